@@ -38,7 +38,10 @@ def test_drop_feedback():
     n = len(fb_frames(pt))
     dropped = eng.counters["faults.drop_feedback.dropped"]
     assert 30 < dropped < 70 and n == 250 - dropped
-    assert all(not (100 <= k < 200) or True for k, _, _ in fb_frames(pt))
+    # only ticks inside the fault window lose their Feedback: every tick outside it has exactly one
+    sent = np.bincount([k for k, _, _ in fb_frames(pt)], minlength=250)
+    assert all(sent[k] == 1 for k in range(250) if not 100 <= k < 200)
+    assert (sent[100:200] == 0).sum() == dropped
     assert eng.summary()["faults"]["drop_feedback"]["dropped"] == dropped
 
 
@@ -151,7 +154,18 @@ def test_leakage_supply_loss_stuck_spool_external_force():
         for m in eng.tick([ctl.command(1), ctl.sync_frame()]):
             ctl.observe(m)
         xs.append(eng.state(1)["X"])
-    assert max(xs[101:]) - min(xs[101:]) < 1e-9 and max(xs[:100]) - min(xs[:100]) >= 0
+    # the same command sequence without the fault moves the spool: the stuck run's flat X is the fault's doing
+    free = Engine([1], seed=3)
+    ctl_free = MiniController()
+    xs_free = []
+    for k in range(300):
+        if k == 100:
+            ctl_free.target[1] += 5e-3
+        for m in free.tick([ctl_free.command(1), ctl_free.sync_frame()]):
+            ctl_free.observe(m)
+        xs_free.append(free.state(1)["X"])
+    assert max(xs[101:]) - min(xs[101:]) < 1e-9
+    assert max(abs(x - xs_free[99]) for x in xs_free[101:]) > 1e-4  # opened by > 0.1 mm after the step
     assert eng.state(1)["drive_setpoint"] > 1e-4  # commanded away, spool did not follow
     # leakage: with a load held against leakage, more leakage means more spool opening needed
     forces = [{"type": "external_force", "profile": "constant", "newtons": 300.0}]

@@ -66,13 +66,17 @@ def test_bias_and_stuck():
     sens.bias["p_a"][0] = 2e5
     plant.step(DriveMode.SPOOL_POSITION, 2e-4, 0.0)
     m1 = sens.measure(plant.state)
+    y1 = float(plant.state.Y[0])
     assert m1.p_a[0] == pytest.approx(plant.state.P_A[0] + sens.p_offset["p_a"][0] + 2e5, abs=5 * P.p_noise)
     sens.stuck["spool_position"][0] = True
     for _ in range(5):
         plant.step(DriveMode.SPOOL_POSITION, -2e-4, 0.0)
         m2 = sens.measure(plant.state)
     assert m2.spool_position[0] == m1.spool_position[0]
-    assert m2.position[0] != m1.position[0] or True  # position keeps updating (may be unchanged by chance)
+    # the other channels are not stuck: the encoder still reads the moving piston (within one count of
+    # quantisation plus offset-free noise) and the piston did move
+    assert abs(plant.state.Y[0] - y1) > 10 * P.enc_res
+    assert m2.position[0] == pytest.approx(plant.state.Y[0], abs=2 * P.enc_res)
 
 
 def _numpy_reference(p: IEHAParams, n: int, seed: int):
