@@ -4,6 +4,9 @@ DBC has no way to take the node ID as a parameter, so every per-node message is 
 (frame ID = function base + node ID). Both files come from the one template so that they cannot drift apart;
 a test compares the checked-in files with this generator's output.
 
+With the template's ``[canopen]`` section it also writes the CANopen profile's DBC and EDS
+(``dbc.canopen``).
+
 Usage: ``python -m dbc.generate [--check | --markdown]`` (``--check`` exits 1 if a checked-in file is stale,
 ``--markdown`` prints the message and signal tables of docs/protocol.md).
 """
@@ -187,10 +190,32 @@ def _file_comment(tpl: dict[str, Any], profile: str) -> str:
     )
 
 
+def canopen_template(tpl: dict[str, Any]) -> dict[str, Any]:
+    """The template of the CANopen profile's DBC: the base profile's PDO/SYNC messages and the [canopen]
+    messages (NMT, EMCY, SDO, heartbeat) that replace the rest of the base profile's frames."""
+    co = tpl["canopen"]
+    base = tpl["profile"][co["base_profile"]]
+    msgs = [dict(m, profiles=["canopen"]) for m in tpl["message"]
+            if co["base_profile"] in m["profiles"] and m["function"] in co["pdo_functions"]]  # fmt: skip
+    msgs += [dict(m, profiles=["canopen"]) for m in co["message"]]
+    return dict(
+        tpl,
+        message=msgs,
+        value_tables={**tpl["value_tables"], **co["value_tables"]},
+        profile={"canopen": dict(base, file=co["dbc_file"], bus_type=base["bus_type"] + " (CANopen)")},
+    )
+
+
 def outputs(tpl: dict[str, Any] | None = None) -> dict[Path, str]:
-    """Every generated file and its text."""
+    """Every generated file and its text: one DBC per profile, the CANopen profile's DBC and its EDS."""
+    from . import canopen  # imports this module
+
     tpl = tpl or load_template()
-    return {HERE / p["file"]: render(tpl, name) for name, p in tpl["profile"].items()}
+    out = {HERE / p["file"]: render(tpl, name) for name, p in tpl["profile"].items()}
+    if "canopen" in tpl:
+        out[HERE / tpl["canopen"]["dbc_file"]] = render(canopen_template(tpl), "canopen")
+        out[HERE / tpl["canopen"]["eds_file"]] = canopen.render_eds(tpl)
+    return out
 
 
 def markdown(tpl: dict[str, Any] | None = None) -> str:
