@@ -208,7 +208,7 @@ def object_dictionary(tpl: dict[str, Any] | None = None) -> dict[int, Object]:
             ("Product code", "UNSIGNED32", "const", co["product_code"], {}),
             ("Revision number", "UNSIGNED32", "const", (major << 16) | minor, {}),
             ("Serial number", "UNSIGNED32", "const", 0, {"plus_node": True}),
-        ]),  # fmt: skip
+        ]),
     ]
     base = co["manufacturer_base"]
     for p in tpl["parameter"]:
@@ -365,5 +365,6 @@ def markdown_objects(tpl: dict[str, Any] | None = None) -> str:
     for idx, obj in od.items():
         for e in obj.entries:
             name = e.name if obj.kind == "VAR" else f"{obj.name}: {e.name}"
-            out.append(f"| 0x{idx:04X} | {e.sub} | {name} | {e.dtype} | {e.access} | {_eds_value(e) or 'the device'} |")
+            value = _eds_value(e) or "the device"
+            out.append(f"| 0x{idx:04X} | {e.sub} | {name} | {e.dtype} | {e.access} | {value} |")
     return "\n".join(out)
