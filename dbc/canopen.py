@@ -22,6 +22,7 @@ from .generate import load_template
 
 # ---------------------------------------------------------------------------------------------- constants
 NMT_ID = 0x000
+SYNC_ID = 0x080
 SDO_TX_BASE = 0x580  # server -> client
 SDO_RX_BASE = 0x600  # client -> server
 HEARTBEAT_BASE = 0x700

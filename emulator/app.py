@@ -45,6 +45,7 @@ class RunConfig:
     cpu: int | None = None
     bus_timeout_s: float = 10.0
     ring: int = 1 << 17
+    profile: str = "classic"  # or "canopen": each Engine behind emulator.canopen.CANopenEngine
 
 
 def load_params(p: Any) -> Any:
@@ -133,6 +134,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         cpu=args.cpu,
         bus_timeout_s=args.bus_timeout,
         ring=args.ring or 1,
+        profile=getattr(args, "profile", "classic"),
     )
 
 
@@ -170,6 +172,10 @@ class Run:
                 bitrate=spec.bitrate,
                 data_bitrate=spec.data_bitrate,
             )
+            if cfg.profile == "canopen":
+                from .canopen import CANopenEngine
+
+                eng = CANopenEngine(eng)
             link = Link(spec=spec, engine=eng)
             if opener is not None:
                 link.opener = opener
@@ -230,6 +236,8 @@ class Run:
                 lines.append(
                     f"ieha-emu: note: configured traffic {load:.0f} % is above the usual 80 % design limit"
                 )
+        if c.profile != "classic":
+            lines.append("ieha-emu: profile canopen: CiA 301 NMT, SDO, heartbeat, EMCY (ieha_canopen.eds)")
         if c.faults:
             lines.append(f"ieha-emu: faults: {', '.join(f.type for f in c.faults)}")
         if self.rt_report:

@@ -114,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=10.0,
         help="exit 1 if a lost bus is not back within S seconds (default 10)",
     )
+    r.add_argument(
+        "--profile",
+        choices=["classic", "canopen"],
+        default="classic",
+        help="protocol on the parameter/heartbeat/EMCY IDs: classic (ParamRequest, Heartbeat; default) or "
+        "canopen (CiA 301 NMT, SDO, heartbeat, EMCY; dbc/ieha_canopen.dbc, .eds)",
+    )
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     r.add_argument("-q", "--quiet", action="store_true", help="no per-run banner, summary only")
     d = sub.add_parser(

@@ -127,6 +127,9 @@ class CANopenEngine:
                 continue
             if plain and aid == co.NMT_ID:
                 self._nmt(data, out)
+            elif plain and aid == co.SYNC_ID and len(data) < 2:
+                c["canopen.rx.sync_cia301"] += 1  # a CiA 301 SYNC (no or 1-byte counter): ticks the
+                # lock-step runner like ours; the Engine would count it as a wrong-length SYNC
             elif plain and aid in self._sdo:
                 n = self._sdo[aid]
                 st = self.n[n].nmt.state
