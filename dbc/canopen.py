@@ -125,9 +125,12 @@ def _record(index: int, name: str, subs: list[tuple[str, str, str, Any, dict[str
 
 
 def _signal_type(sig: dict[str, Any]) -> str:
+    """The narrowest type that holds the field where it lies in its first byte: masters (the canopen
+    library) read a bit field by unpacking the type's width from the field's byte offset."""
     if sig["len"] == 1:
         return "BOOLEAN"
-    width = 8 if sig["len"] <= 8 else 16 if sig["len"] <= 16 else 32
+    span = sig["start"] % 8 + sig["len"]
+    width = 8 if span <= 8 else 16 if span <= 16 else 32
     if sig["type"] == "f":
         return "REAL32"
     return ("INTEGER" if sig["type"] == "s" else "UNSIGNED") + str(width)
