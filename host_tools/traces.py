@@ -116,7 +116,7 @@ class TraceWriter:
         except (ImportError, NotImplementedError) as exc:
             raise TraceError(f"{self.path}: format needs an optional package: {exc}") from None
         self.frames = 0
-        self._numeric_channels = header.format in (".blf", ".asc")
+        self._numeric_channels = header.format in (".blf", ".asc", ".mf4")
         if header.format == ".asc" and hasattr(self.writer, "file"):
             self.writer.file.write(HEADER_TAG + header.to_json() + "\n")
         self._write_meta()
@@ -128,7 +128,7 @@ class TraceWriter:
 
     def write(self, msg: can.Message) -> None:
         if self._numeric_channels and not isinstance(msg.channel, int):
-            # BLF/ASC store a channel number; a bus name ("vcan0", a multicast group) maps to channel 1
+            # BLF/ASC/MF4 store a channel number; a bus name ("vcan0", a multicast group) maps to channel 1
             msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
