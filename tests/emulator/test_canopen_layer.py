@@ -201,8 +201,8 @@ def test_wrong_state_status_is_abort_0x08000022():
 
 @pytest.mark.skipif(not hasattr(ParamStatus, "WRONG_STATE"), reason="firmware has no WRONG_STATE status yet")
 def test_guarded_objects_answer_0x08000022_while_enabled():
-    """Every writable parameter written while ENABLED: the SDO abort 0x08000022 exactly where the classic
-    ParamRequest answers WRONG_STATE, the value unchanged there."""
+    """Every writable parameter written (a new valid value) while ENABLED: either accepted and in force, or
+    refused with SDO abort 0x08000022 and unchanged; at least one is guarded."""
     e = booted([1])
     codec, sender = Codec(), E2ESender()
     e.tick([M(0, [1, 0])])
@@ -216,15 +216,18 @@ def test_guarded_objects_answer_0x08000022_while_enabled():
         if p["access"] != "rw":
             continue
         obj = co.object_dictionary(TPL)[0x2000 + p["index"]].entries[0]
-        value = fw.param_value(p["index"])
+        old = fw.param_value(p["index"])
+        value = old + 1 if obj.dtype.startswith("UNSIGNED") else old * 0.9
         cmd = codec.encode("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": 0.0}, sender)
         out = e.tick([cmd, M(0x601, expedited(0x2000 + p["index"], 0, obj.pack(value)))])
         (reply,) = [bytes(m.data) for m in out if m.arbitration_id == 0x581]
         if reply[0] == 0x80:
             assert abort_code(reply) == 0x08000022, p["name"]
+            assert fw.param_value(p["index"]) == old
             guarded += 1
         else:
             assert reply[0] == 0x60
+            assert fw.param_value(p["index"]) == pytest.approx(value, rel=1e-6)
     assert guarded >= 1
 
 
