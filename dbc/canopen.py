@@ -362,6 +362,33 @@ def render_eds(tpl: dict[str, Any] | None = None) -> str:
     return "\n".join(lines)
 
 
+def markdown(tpl: dict[str, Any] | None = None) -> str:
+    """docs/protocol.md's CANopen block: the frames of the profile, EMCY codes, abort codes, objects."""
+    tpl = tpl or load_template()
+    cot = tpl["canopen"]
+    out = ["| function | frame ID | DLC | rate | sender | layout |", "|---|---|---:|---|---|---|"]
+    kept = [m for m in tpl["message"]
+            if cot["base_profile"] in m["profiles"] and m["function"] in cot["pdo_functions"]]  # fmt: skip
+    for m in sorted([*kept, *cot["message"]], key=lambda m: m["base"]):
+        fid = f"{m['base']:#05x} + n" if m.get("node", True) else f"{m['base']:#05x}"
+        rate = f"{m['cycle_ms']} ms" if m["cycle_ms"] else "event"
+        if m["function"] == "Heartbeat":
+            rate = "0x1017 (default 100 ms)"
+        layout = "CiA 301"
+        if m in kept:
+            layout = "classic profile (E2E)" if m["e2e"] else "classic profile"
+        out.append(f"| {m['function']} | {fid} | {m['dlc']} | {rate} | {m['sender']} | {layout} |")
+    faults = tpl["value_tables"]["FaultCode"]
+    by_name = {v: k for k, v in faults.items()}
+    out += ["", "| FaultCode | EMCY error code | error register (0x1001) |", "|---|---|---|"]
+    for name, e in cot["emcy"].items():
+        out.append(f"| {by_name[name]} {name} | 0x{e['code']:04X} | 0x{0x01 | e['register']:02X} |")
+    out.append("| (fault cleared) | 0x0000 error reset | 0x00 |")
+    out += ["", "| refused write (ParamStatus) | SDO abort code |", "|---|---|"]
+    out += [f"| {k} | 0x{v:08X} |" for k, v in cot["param_status_abort"].items()]
+    return "\n".join(out) + "\n\n" + markdown_objects(tpl)
+
+
 def markdown_objects(tpl: dict[str, Any] | None = None) -> str:
     """docs/protocol.md's object dictionary table."""
     od = object_dictionary(tpl)

@@ -280,13 +280,15 @@ def markdown_messages(tpl: dict[str, Any] | None = None) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if a checked-in DBC differs")
-    ap.add_argument("--markdown", nargs="?", const="all", choices=["all", "messages", "parameters"],
+    ap.add_argument("--markdown", nargs="?", const="all",
+                    choices=["all", "messages", "parameters", "canopen"],
                     help="print the docs/protocol.md tables and exit")  # fmt: skip
     args = ap.parse_args(argv)
     if args.markdown:
-        fn = {"all": markdown, "messages": markdown_messages, "parameters": markdown_parameters}[
-            args.markdown
-        ]
+        from . import canopen
+
+        fn = {"all": markdown, "messages": markdown_messages, "parameters": markdown_parameters,
+              "canopen": canopen.markdown}[args.markdown]  # fmt: skip
         print(fn())
         return 0
     stale = []
