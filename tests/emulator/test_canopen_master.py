@@ -239,3 +239,35 @@ def test_closed_loop_through_pdos_in_lockstep(rig):
     assert len(positions) > 900
     assert abs(positions[-1] - target) < 1e-3 < abs(positions[0] - target)
     assert dev.engine.engine.state(1)["state"] == 2  # ENABLED throughout: no watchdog, no E2E fault
+
+
+@pytest.mark.e2e
+def test_cli_profile_canopen_over_udp_multicast(procs, udp_bus_args):
+    """``ieha-emu run --profile canopen`` as a user starts it, the canopen library as master in this process
+    over an interface-local udp_multicast group: heartbeat, identity by SDO, a parameter write, NMT reset."""
+    from .conftest import PY
+
+    args, group, port = udp_bus_args
+    emu = procs([PY, "-m", "emulator", "run", *args, "--nodes", "3", "--profile", "canopen"])
+    net = canopen.Network()
+    net.connect(interface="udp_multicast", channel=group, port=port, fd=False)
+    try:
+        node = canopen.RemoteNode(3, str(EDS))
+        node.sdo.RESPONSE_TIMEOUT = 5.0
+        net.add_node(node)
+        assert node.nmt.wait_for_heartbeat(LIVE) == "PRE-OPERATIONAL"
+        assert node.sdo[0x1018][4].raw == 3 and node.sdo[0x1008].raw == "Virtual IEHA"
+        node.sdo[0x2003].raw = 90.0  # PositionSoftLimitMax [mm]
+        assert node.sdo[0x2003].raw == pytest.approx(90.0)
+        with pytest.raises(canopen.SdoAbortedError) as e:
+            node.sdo[0x2003].raw = 1.0  # below PositionSoftLimitMin (5 mm)
+        assert e.value.code == 0x06090030
+        node.nmt.state = "RESET COMMUNICATION"
+        node.nmt.wait_for_bootup(LIVE)
+        node.nmt.state = "OPERATIONAL"
+        node.tpdo.read(from_od=True)
+        node.tpdo[1].wait_for_reception(LIVE)
+        assert node.tpdo[1]["Feedback PDO data.State"].raw in (1, 2, 3)
+    finally:
+        net.disconnect()
+    assert emu.poll() is None, emu.stderr.read()
