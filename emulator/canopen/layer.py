@@ -215,6 +215,10 @@ class CANopenEngine:
                 continue
             every = round(node.heartbeat_ms * self.rate / 1000.0)
             if every > 0 and (k + n) % every == 0:
+                faults = self.engine.faults
+                if any(f.type == "heartbeat_stop" and f.applies(n) and f.active(k) for f in faults):
+                    self.counters["canopen.tx.heartbeat_suppressed"] += 1  # the fault acts on ours
+                    continue
                 out.append((0, self._frame(co.HEARTBEAT_BASE + n, bytes([node.nmt.state]))))
                 self.counters["canopen.tx.heartbeat"] += 1
 

@@ -269,3 +269,15 @@ def test_fuzz_never_raises_and_answers_well_formed(ticks):
             assert 0 <= e.n[n].heartbeat_ms <= 0xFFFF
             fw = e.engine.device.node(n).params
             assert 1e-3 <= fw.watchdog_timeout <= 1.0 and 1 <= fw.feedback_rate_divider <= 100
+
+
+def test_heartbeat_stop_fault_silences_the_canopen_heartbeat():
+    from emulator.faults import Fault
+
+    e = booted([1])
+    k = e.tick_count
+    e.inject(Fault("heartbeat_stop", nodes=[1], start_tick=k, duration_ticks=300))
+    beats = [m for _ in range(300) for m in e.tick([]) if m.arbitration_id == 0x701]
+    assert beats == [] and e.counters["canopen.tx.heartbeat_suppressed"] == 3
+    beats = [m for _ in range(200) for m in e.tick([]) if m.arbitration_id == 0x701]
+    assert [bytes(m.data) for m in beats] == [b"\x7f", b"\x7f"]
