@@ -286,6 +286,7 @@ class Run:
                     "bus_load_pct": measured,
                     "configured_load_pct": conf.get("load_pct"),
                     "bus_events": dict(link.counters),
+                    **({"canopen": es["canopen"]} if "canopen" in es else {}),
                 }
             )
         ticks = m.n
@@ -361,6 +362,12 @@ class Run:
                     + "; ".join(
                         f"{t} " + ", ".join(f"{k} {v}" for k, v in d.items()) for t, d in b["faults"].items()
                     )
+                )
+            if "canopen" in b:
+                cs = b["canopen"]
+                lines.append(
+                    "  canopen: NMT state " + ", ".join(f"node {n} {v}" for n, v in cs["nmt_state"].items())
+                    + "; " + (", ".join(f"{k} {v}" for k, v in cs["counters"].items()) or "no events")
                 )
             ev = b["bus_events"]
             if ev:

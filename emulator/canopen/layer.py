@@ -94,6 +94,7 @@ class CANopenEngine:
         self._cmd = {codec.frame_id("Command", n): n for n in self.nodes}
         self._sdo = {co.SDO_RX_BASE + n: n for n in self.nodes}
         self._backlog: dict[int, list[bytes]] = {n: [] for n in self.nodes}
+        self.tx_wire_ns = 0  # of what this layer sent (the Engine's figure includes what it dropped)
 
     def __getattr__(self, name: str) -> Any:  # tick_count, codec, state, inject, ... are the Engine's
         return getattr(self.__dict__["engine"], name)
@@ -172,6 +173,9 @@ class CANopenEngine:
                 c["canopen.sdo.unanswered"] += 1
         self._heartbeats(k, out)
         out.sort(key=lambda f: f[0])
+        wire = self.engine.wire_ns
+        self.tx_wire_ns += sum(wire(m) for _, m in out)
+        c["canopen.tx.frames"] += len(out)
         return out
 
     # ---------------------------------------------------------------------------------------- NMT
@@ -279,6 +283,8 @@ class CANopenEngine:
     # ---------------------------------------------------------------------------------------- results
     def summary(self) -> dict[str, Any]:
         s = self.engine.summary()
+        s["engine_tx"], s["tx"] = s["tx"], {"frames": self.counters["canopen.tx.frames"]}
+        s["tx_wire_s"] = self.tx_wire_ns / 1e9
         s["canopen"] = {
             "nmt_state": {n: node.nmt.state for n, node in self.n.items()},
             "counters": self.counters.sub("canopen"),
