@@ -117,7 +117,7 @@ class CANopenEngine:
             if backlog:
                 pending, self._backlog[n] = backlog, []
                 for data in pending:
-                    self._sdo_request(n, data, out, to_engine, jobs)
+                    self._sdo_in(n, data, out, to_engine, jobs)
         for msg in frames_in:
             try:
                 aid = int(msg.arbitration_id)
@@ -136,10 +136,8 @@ class CANopenEngine:
                 st = self.n[n].nmt.state
                 if st in (INITIALISING, co.STATE_STOPPED):
                     c["canopen.sdo.ignored_" + ("stopped" if st == co.STATE_STOPPED else "initialising")] += 1
-                elif jobs.get(n):
-                    self._backlog[n].append(data)  # one transfer step per node per tick
                 else:
-                    self._sdo_request(n, data, out, to_engine, jobs)
+                    self._sdo_in(n, data, out, to_engine, jobs)
             elif aid in self._cmd and not msg.is_extended_id:
                 node = self.n[self._cmd[aid]]
                 if node.nmt.operational:
@@ -227,6 +225,19 @@ class CANopenEngine:
                 self.counters["canopen.tx.heartbeat"] += 1
 
     # ---------------------------------------------------------------------------------------- SDO
+    BACKLOG = 64  # SDO requests of a node waiting for the tick after a parameter access; more are dropped
+
+    def _sdo_in(self, n: int, data: bytes, out: list, to_engine: list, jobs: dict) -> None:
+        """Serve one request, or keep it for the next tick while a parameter access of this node is open
+        (the firmware answers that one in this tick; a client waits for it anyway)."""
+        if jobs.get(n):
+            if len(self._backlog[n]) < self.BACKLOG:
+                self._backlog[n].append(data)
+            else:
+                self.counters["canopen.sdo.backlog_dropped"] += 1
+            return
+        self._sdo_request(n, data, out, to_engine, jobs)
+
     def _sdo_request(self, n: int, data: bytes, out: list, to_engine: list, jobs: dict) -> None:
         node = self.n[n]
         res = node.sdo.handle(data)

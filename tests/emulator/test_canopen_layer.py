@@ -281,3 +281,14 @@ def test_heartbeat_stop_fault_silences_the_canopen_heartbeat():
     assert beats == [] and e.counters["canopen.tx.heartbeat_suppressed"] == 3
     beats = [m for _ in range(200) for m in e.tick([]) if m.arbitration_id == 0x701]
     assert [bytes(m.data) for m in beats] == [b"\x7f", b"\x7f"]
+
+
+def test_requests_behind_a_parameter_access_wait_in_order_and_the_backlog_is_bounded():
+    e = booted([1])
+    read = [0x40, 0x01, 0x20, 0, 0, 0, 0, 0]  # WatchdogTimeout: a firmware access, one per tick
+    replies = [bytes(m.data) for m in e.tick([M(0x601, read)] * 3) if m.arbitration_id == 0x581]
+    assert len(replies) == 1
+    replies += [bytes(m.data) for _ in range(2) for m in e.tick([]) if m.arbitration_id == 0x581]
+    assert replies == [bytes([0x4B, 0x01, 0x20, 0, 20, 0, 0, 0])] * 3
+    e.tick([M(0x601, read)] * (e.BACKLOG + 10))
+    assert e.counters["canopen.sdo.backlog_dropped"] == 9
