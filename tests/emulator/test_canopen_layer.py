@@ -292,3 +292,27 @@ def test_requests_behind_a_parameter_access_wait_in_order_and_the_backlog_is_bou
     assert replies == [bytes([0x4B, 0x01, 0x20, 0, 20, 0, 0, 0])] * 3
     e.tick([M(0x601, read)] * (e.BACKLOG + 10))
     assert e.counters["canopen.sdo.backlog_dropped"] == 9
+
+
+def test_pdos_are_the_classic_profiles_bit_for_bit():
+    """Same seed, same Command frames from tick 60 on: the CANopen profile's Feedback and Diagnostics PDOs
+    are byte-identical to the classic profile's (layouts, E2E CRC and counter, sensor noise)."""
+    classic, cano = Engine([1], seed=7), CANopenEngine(Engine([1], seed=7))
+    codec, s1, s2 = Codec(), E2ESender(), E2ESender()
+    pdo = (0x181, 0x281)
+    got: dict[str, list] = {"classic": [], "canopen": []}
+    for k in range(400):
+        a, b = [], []
+        if k == 60:
+            b.append(M(0, [1, 1]))
+        if k >= 60:
+            x = 1e-4 if k < 250 else -1e-4
+            sig = {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": x}
+            a.append(codec.encode("Command", 1, sig, s1, si=True))
+            b.append(codec.encode("Command", 1, sig, s2, si=True))
+        fa, fb = classic.tick(a), cano.tick(b)
+        if k >= 60:
+            got["classic"] += [(k, m.arbitration_id, bytes(m.data)) for m in fa if m.arbitration_id in pdo]
+            got["canopen"] += [(k, m.arbitration_id, bytes(m.data)) for m in fb if m.arbitration_id in pdo]
+    assert len(got["classic"]) > 350 and got["canopen"] == got["classic"]
+    assert cano.state(1)["state"] == 2
