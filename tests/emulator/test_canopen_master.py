@@ -99,7 +99,8 @@ def test_boot_heartbeat_nmt_sdo_emcy_with_the_canopen_library(rig):
         net.subscribe(0x700 + n, lambda cob, data, ts, n=n: beats[n].append(data[0]))
     net.sync.start(0.001)  # the device runs one tick per SYNC
 
-    n1.nmt.wait_for_bootup(LIVE)
+    # (not nmt.wait_for_bootup: it waits for a boot-up after the call, and this one may already be out)
+    _wait(lambda: beats[1] and beats[2], "boot-up of both nodes")
     assert beats[1][0] == 0 and beats[2][0] == 0  # the boot-up message is state 0
     assert n1.nmt.wait_for_heartbeat(LIVE) == "PRE-OPERATIONAL"
 
@@ -173,8 +174,9 @@ def test_boot_heartbeat_nmt_sdo_emcy_with_the_canopen_library(rig):
     k = dev.engine.tick_count + 5
     lost = Fault("supply_loss", nodes=[1], start_tick=k, duration_ticks=200, params={"factor": 0.0})
     dev.engine.inject(lost)
-    err = n1.emcy.wait(timeout=LIVE)
-    assert err is not None and err.code == 0xFF08 and err.register & 0x81 == 0x81
+    _wait(lambda: n1.emcy.log, "an EMCY")  # (emcy.wait would miss one sent before the call)
+    err = n1.emcy.log[0]
+    assert err.code == 0xFF08 and err.register & 0x81 == 0x81 and n1.emcy.active == [err]
     assert err.data[0] == 8  # manufacturer bytes: FaultCode SUPPLY_PRESSURE_LOSS
     assert n1.sdo[0x1001].raw == err.register
     _wait(lambda: dev.engine.tick_count > k + 260, "supply back")
@@ -184,8 +186,9 @@ def test_boot_heartbeat_nmt_sdo_emcy_with_the_canopen_library(rig):
     for reset in (0, 1, 1):
         msg = codec.encode("Command", 1, {"Mode": 0, "FaultReset": reset}, sender)
         net.send_message(msg.arbitration_id, msg.data)
-    reset_emcy = n1.emcy.wait(emcy_code=0, timeout=LIVE)
-    assert reset_emcy is not None and reset_emcy.register == 0 and not n1.emcy.active
+    _wait(lambda: len(n1.emcy.log) > 1, "the error reset EMCY")
+    reset_emcy = n1.emcy.log[1]
+    assert reset_emcy.code == 0 and reset_emcy.register == 0 and not n1.emcy.active
     assert n1.sdo[0x1001].raw == 0
 
 
@@ -195,8 +198,10 @@ def test_closed_loop_through_pdos_in_lockstep(rig):
     drives the piston to a target."""
     dev, net, nodes = rig
     n1 = nodes[1]
+    booted: list[int] = []
+    net.subscribe(0x701, lambda cob, data, ts: booted.append(data[0]))
     net.sync.start(0.001)
-    n1.nmt.wait_for_bootup(LIVE)
+    _wait(lambda: 0 in booted, "boot-up of node 1")
     net.sync.stop()
     time.sleep(0.05)
     n1.tpdo.read(from_od=True)
@@ -262,8 +267,10 @@ def test_cli_profile_canopen_over_udp_multicast(procs, udp_bus_args):
         with pytest.raises(canopen.SdoAbortedError) as e:
             node.sdo[0x2003].raw = 1.0  # below PositionSoftLimitMin (5 mm)
         assert e.value.code == 0x06090030
+        beats: list[int] = []
+        net.subscribe(0x703, lambda cob, data, ts: beats.append(data[0]))
         node.nmt.state = "RESET COMMUNICATION"
-        node.nmt.wait_for_bootup(LIVE)
+        _wait(lambda: 0 in beats, "boot-up after reset communication")
         node.nmt.state = "OPERATIONAL"
         node.tpdo.read(from_od=True)
         node.tpdo[1].wait_for_reception(LIVE)
