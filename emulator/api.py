@@ -77,6 +77,7 @@ class Emulator:
         faults: a scenario TOML path, or Fault objects / dicts (``{"type": "drop_feedback", ...}``).
         rate: tick rate [Hz]. duration: stop by itself after this many seconds of device time.
         process: realtime only — run ``ieha-emu run`` in a subprocess.
+        profile: ``"classic"`` or ``"canopen"`` (CiA 301 device layer, ``emulator.canopen``).
     """
 
     def __init__(
@@ -102,7 +103,11 @@ class Emulator:
         bus_kwargs: dict[str, Any] | None = None,
         bus_timeout: float = 10.0,
         log: Any = None,
+        profile: str = "classic",
     ) -> None:
+        if profile not in ("classic", "canopen"):
+            raise ValueError(f"profile must be classic or canopen, got {profile!r}")
+        self.profile = profile
         if mode not in ("realtime", "lockstep", "fast"):
             raise ValueError(f"mode must be realtime, lockstep or fast, got {mode!r}")
         self.mode = mode
@@ -147,6 +152,7 @@ class Emulator:
             margin_us=margin_us,
             tx_phase_us=tx_phase_us,
             bus_timeout_s=bus_timeout,
+            profile=profile,
         )
         self._params_arg, self._fw_arg, self._faults_arg = params, firmware_params, faults
         self._lock = threading.Lock()
@@ -191,6 +197,10 @@ class Emulator:
                 rate=c.rate,
                 bus_timing=c.bus_timing,
             )
+            if self.profile == "canopen":
+                from .canopen import CANopenEngine
+
+                self.engine = CANopenEngine(self.engine)
             return self
         self.run = Run(self.cfg, stop=self._stop, log=self._log)
         link = self.run.links[0]
@@ -466,6 +476,8 @@ class Emulator:
         ]
         if spec.fd:
             args += ["--fd", "--data-bitrate", str(spec.data_bitrate)]
+        if self.profile != "classic":
+            args += ["--profile", self.profile]
         if spec.kwargs:
             args += ["--bus-kwargs", *(f"{k}={v}" for k, v in spec.kwargs.items())]
         if self.cfg.duration_s:

@@ -316,3 +316,16 @@ def test_pdos_are_the_classic_profiles_bit_for_bit():
             got["canopen"] += [(k, m.arbitration_id, bytes(m.data)) for m in fb if m.arbitration_id in pdo]
     assert len(got["classic"]) > 350 and got["canopen"] == got["classic"]
     assert cano.state(1)["state"] == 2
+
+
+def test_python_api_profile_canopen_bus_free():
+    from emulator.api import Emulator
+
+    with Emulator(None, nodes=[4], mode="fast", profile="canopen") as emu:
+        out = emu.step(60)
+        assert [bytes(m.data) for m in out if m.arbitration_id == 0x704] == [b"\x00"]
+        out = emu.step(1, [M(0x604, [0x40, 0x18, 0x10, 4, 0, 0, 0, 0])])
+        serial = [bytes(m.data) for m in out if m.arbitration_id == 0x584]
+        assert serial == [bytes([0x43, 0x18, 0x10, 4, 4, 0, 0, 0])]  # 0x1018:4 serial number = node ID
+    with pytest.raises(ValueError, match="profile"):
+        Emulator(None, profile="j1939")
