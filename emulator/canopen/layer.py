@@ -24,6 +24,7 @@ from typing import Any
 
 import can
 
+from dbc import EncodeError
 from dbc import canopen as co
 from dbc.generate import load_template
 
@@ -248,9 +249,14 @@ class CANopenEngine:
             out.append((0, self._frame(co.SDO_TX_BASE + n, res)))
             return
         p = res.entry.param
-        to_engine.append(self.engine.codec.encode(
-            "ParamRequest", n, {"ParamIndex": p, "ParamAccess": int(res.write), "ParamValue": res.value}
-        ))  # fmt: skip
+        try:
+            req = self.engine.codec.encode(
+                "ParamRequest", n, {"ParamIndex": p, "ParamAccess": int(res.write), "ParamValue": res.value}
+            )
+        except (EncodeError, ValueError, OverflowError):  # a float32 beyond ParamValue's DBC range
+            out.append((0, self._frame(co.SDO_TX_BASE + n, node.sdo.refuse(res, "range"))))
+            return
+        to_engine.append(req)
         jobs.setdefault(n, []).append(res)
 
     def _param_response(self, node: _Node, msg: can.Message, off: int, out: list, jobs: dict) -> None:

@@ -187,6 +187,10 @@ class SdoServer:
     def _ack(self, e: Entry, toggle: int | None) -> bytes:
         return co.sdo_download_ack(e.index, e.sub) if toggle is None else co.sdo_download_segment_ack(toggle)
 
+    def refuse(self, job: ParamJob, key: str) -> bytes:
+        """The abort of a job that cannot be handed to the firmware."""
+        return self._abort(job.entry.index, job.entry.sub, key)
+
     # ---------------------------------------------------------------------------------------- results
     def finish(self, job: ParamJob, status: str, value: float) -> bytes:
         """The answer to ``job`` once the firmware served it (``status``: its ParamStatus name)."""

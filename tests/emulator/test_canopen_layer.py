@@ -149,6 +149,8 @@ def test_read_only_missing_and_out_of_range():
         ([0x40, 0x18, 0x10, 9, 0, 0, 0, 0], "no_sub"),
         ([0x2B, 0x01, 0x20, 0, 0xE9, 0x03, 0, 0], "range"),  # WatchdogTimeout 1001 ms
         ([0x23, 0x04, 0x20, 0, *struct.pack("<f", float("nan"))], "range"),
+        ([0x23, 0x04, 0x20, 0, *struct.pack("<f", 3.4028e38)], "range"),  # beyond ParamValue's DBC range
+        ([0x23, 0x04, 0x20, 0, *struct.pack("<f", float("-inf"))], "range"),
         ([0x2F, 0x05, 0x20, 0, 0, 0, 0, 0], "range"),  # FeedbackRateDivider 0
     ]:
         (reply,) = sdo(e, 2, data)
@@ -254,8 +256,14 @@ _sdo_like = st.builds(
 )
 
 
+_real_write = st.builds(
+    lambda n, idx, v: M(0x600 + n, bytes([0x23, idx, 0x20, 0]) + struct.pack("<f", v)),
+    st.sampled_from([1, 2]), st.sampled_from([2, 3, 4, 8]), st.floats(width=32),
+)
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.lists(st.one_of(_frame, _sdo_like), max_size=6), min_size=1, max_size=25))
+@given(st.lists(st.lists(st.one_of(_frame, _sdo_like, _real_write), max_size=6), min_size=1, max_size=25))
 def test_fuzz_never_raises_and_answers_well_formed(ticks):
     e = booted()
     states = {co.STATE_PRE_OPERATIONAL, co.STATE_OPERATIONAL, co.STATE_STOPPED}
