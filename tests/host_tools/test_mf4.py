@@ -92,3 +92,17 @@ def test_record_to_mf4(vchannel, tmp_path):
     tr = traces.load(path)
     assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
     assert tr.header.complete and tr.header.frames == n
+
+
+def test_trace_commands_read_mf4(capsys, lockstep_factory, tmp_path):
+    """``ieha-ctl verify`` and ``jitter`` on a lock-step trace stored as MF4: bit-exact, 300 feedbacks."""
+    import json
+
+    from host_tools.cli import main
+
+    path = lockstep_factory(tmp_path / "lockstep.mf4")
+    assert main(["verify", str(path), "--seed", "7"]) == 0
+    assert "MATCH (bit-exact)" in capsys.readouterr().out
+    assert main(["jitter", str(path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["lockstep"] and r["ids"]["Feedback_N01"]["count"] == 300
