@@ -337,3 +337,31 @@ def test_python_api_profile_canopen_bus_free():
         assert serial == [bytes([0x43, 0x18, 0x10, 4, 4, 0, 0, 0])]  # 0x1018:4 serial number = node ID
     with pytest.raises(ValueError, match="profile"):
         Emulator(None, profile="j1939")
+
+
+_any_sdo = st.builds(
+    lambda cmd, idx, sub, rest: bytes([cmd, *idx.to_bytes(2, "little"), sub]) + rest,
+    st.integers(0, 255),
+    st.sampled_from([0x1001, 0x1008, 0x1017, 0x1018, 0x2001, 0x2002, 0x2003, 0x2004, 0x2005, 0x2006, 0x2009]),
+    st.integers(0, 1), st.binary(min_size=0, max_size=4),
+)
+
+
+_hb_write = st.builds(  # always accepted: heartbeat time 0..65535 ms
+    lambda v: bytes([0x2B, 0x17, 0x10, 0, *v.to_bytes(2, "little"), 0, 0]), st.integers(0, 65535)
+)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(_any_sdo, _hb_write), min_size=1, max_size=30))
+def test_fuzz_sdo_changes_values_only_with_a_download_ack(requests):
+    """One SDO request per tick: whenever a value changed, the answer was a download acknowledgement
+    (initiate 0x60, or the last segment's 0x20/0x30); aborts and uploads never change anything."""
+    e = booted([1])
+    for data in requests:
+        before = snapshot(e)
+        replies = sdo(e, 1, data)
+        if snapshot(e) != before:
+            assert len(replies) == 1 and replies[0][0] in (0x60, 0x20, 0x30), (data.hex(), replies)
+        for r in replies:
+            assert len(r) == 8
