@@ -10,6 +10,8 @@
   a ParamRequest frame of the classic profile handed to the Engine in this tick — so the firmware serves
   them exactly as in the classic profile (range checks, guarded states); its ParamResponse becomes the
   SDO answer (ParamStatus -> abort code by the template's ``param_status_abort``) and never reaches the bus.
+* NMT reset node restores the writable device parameters to their power-on values (through the same
+  path); reset communication keeps them. Both reset 0x1017 and end an SDO transfer, then boot again.
 * Transmit: Feedback/Diagnostics PDOs only in OPERATIONAL; the Engine's Emergency becomes a CiA 301 EMCY
   (not in STOPPED) and sets 0x1001; the classic Heartbeat is replaced by the boot-up message (once the
   firmware left BOOT, and after each NMT reset) and the 1-byte heartbeat every 0x1017 ms.
@@ -96,6 +98,12 @@ class CANopenEngine:
         self._sdo = {co.SDO_RX_BASE + n: n for n in self.nodes}
         self._backlog: dict[int, list[bytes]] = {n: [] for n in self.nodes}
         self.tx_wire_ns = 0  # of what this layer sent (the Engine's figure includes what it dropped)
+        # power-on values of the writable device parameters (restored by NMT reset node), read from the device
+        self._param_index = {p["name"]: p["index"] for p in tpl["parameter"]}
+        rw = [p["index"] for p in tpl["parameter"] if p["access"] == "rw"]
+        self._power_on = {n: {i: engine.device.node(n).param_value(i) for i in rw} for n in self.nodes}
+        self._jobs: dict[int, list[ParamJob | None]] = {}
+        self._to_engine: list[Any] = []
 
     def __getattr__(self, name: str) -> Any:  # tick_count, codec, state, inject, ... are the Engine's
         return getattr(self.__dict__["engine"], name)
@@ -113,7 +121,8 @@ class CANopenEngine:
         c = self.counters
         out: list[tuple[int, can.Message]] = []
         to_engine: list[Any] = []
-        jobs: dict[int, list[ParamJob]] = {}
+        jobs: dict[int, list[ParamJob | None]] = {}  # per node, the open parameter accesses in order
+        self._jobs, self._to_engine = jobs, to_engine  # None: a reset-node restore (no SDO answer)
         for n, backlog in self._backlog.items():
             if backlog:
                 pending, self._backlog[n] = backlog, []
@@ -168,7 +177,8 @@ class CANopenEngine:
                 self._param_response(node, msg, off, out, jobs)
         for n, left in jobs.items():  # the Engine answers every request in its tick; never expected
             for job in left:
-                out.append((0, self._frame(co.SDO_TX_BASE + n, node_abort(job))))
+                if job is not None:
+                    out.append((0, self._frame(co.SDO_TX_BASE + n, node_abort(job))))
                 c["canopen.sdo.unanswered"] += 1
         self._heartbeats(k, out)
         out.sort(key=lambda f: f[0])
@@ -202,7 +212,24 @@ class CANopenEngine:
                 node.heartbeat_ms = self.hb_default
                 node.sdo.upload = node.sdo.download = None
                 self._backlog[n].clear()
+                if what == "reset_node":
+                    self._restore(n)
                 self._boot(node, out)
+
+    def _restore(self, n: int) -> None:
+        """Reset application: every writable device parameter back to its power-on value, written through
+        the firmware like an SDO write (a soft-limit pair in the order that keeps min < max)."""
+        fw = self.engine.device.node(n)
+        power_on = self._power_on[n]
+        writes = sorted(power_on.items())
+        lo, hi = self._param_index.get("PositionSoftLimitMin"), self._param_index.get("PositionSoftLimitMax")
+        if lo in power_on and hi in power_on and power_on[lo] >= fw.param_value(hi):
+            writes.sort(key=lambda iv: iv[0] != hi)  # raise the max before the min
+        for idx, value in writes:
+            self._to_engine.append(self.engine.codec.encode(
+                "ParamRequest", n, {"ParamIndex": idx, "ParamAccess": 1, "ParamValue": value}
+            ))  # fmt: skip
+            self._jobs.setdefault(n, []).append(None)
 
     def _boot(self, node: _Node, out: list) -> None:
         node.nmt.boot()
@@ -267,6 +294,10 @@ class CANopenEngine:
         job = pending.pop(0)
         dec = self.engine.codec.decode(msg)
         sig = getattr(dec, "signals", None)
+        if job is None:  # a reset-node restore
+            if sig is None or int(sig["ParamStatus"]) != 0:
+                self.counters["canopen.nmt.reset_param_refused"] += 1
+            return
         if sig is None:
             reply = node_abort(job)
         else:

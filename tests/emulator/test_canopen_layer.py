@@ -365,3 +365,27 @@ def test_fuzz_sdo_changes_values_only_with_a_download_ack(requests):
             assert len(replies) == 1 and replies[0][0] in (0x60, 0x20, 0x30), (data.hex(), replies)
         for r in replies:
             assert len(r) == 8
+
+
+def test_reset_node_restores_parameters_reset_communication_keeps_them():
+    e = booted([1])
+
+    def read(index):
+        (r,) = sdo(e, 1, [0x40, index & 0xFF, index >> 8, 0, 0, 0, 0, 0])
+        return r
+
+    fw = e.engine.device.node(1)
+    power_on_max = fw.param_value(3)
+    for data in ([0x23, 0x04, 0x20, 0, *struct.pack("<f", 30.0)],  # PressureLimit 30 bar
+                 [0x23, 0x03, 0x20, 0, *struct.pack("<f", 99.0)],
+                 [0x23, 0x02, 0x20, 0, *struct.pack("<f", 96.0)],  # soft min above the power-on max
+                 [0x2B, 0x17, 0x10, 0, 20, 0, 0, 0]):  # fmt: skip
+        assert sdo(e, 1, data)[0][0] == 0x60
+    e.tick([M(0, [0x82, 1])])  # reset communication: parameters kept, 0x1017 back to 100
+    assert struct.unpack("<f", read(0x2004)[4:])[0] == 30.0 and read(0x1017)[4] == 100
+    out = e.tick([M(0, [0x81, 1])])  # reset node
+    assert [bytes(m.data) for m in out if m.arbitration_id == 0x701] == [b"\x00"]
+    assert fw.param_value(4) == 40.0 and fw.param_value(2) == 5.0
+    assert fw.param_value(3) == pytest.approx(power_on_max, abs=1e-5)  # ParamValue is a float32
+    assert e.counters["canopen.nmt.reset_param_refused"] == 0
+    assert e.nmt_state(1) == co.STATE_PRE_OPERATIONAL
