@@ -247,8 +247,38 @@ class Run:
                 flush=True,
             )
         self.runner.open()
+        from dbc.runinfo import Announcement
+
+        self.announcements = [Announcement(link.spec.as_dict(), self.identity(link)) for link in self.links]
+
+    def identity(self, link: Link) -> dict[str, Any]:
+        """What a recorder on this link's bus puts in its trace header so that ``verify`` can replay it."""
+        import dataclasses as _dc
+
+        def plain(p: Any) -> Any:
+            if p is None:
+                return None
+            if isinstance(p, list | tuple):
+                return [plain(x) for x in p]
+            return p.to_dict() if hasattr(p, "to_dict") else _dc.asdict(p)
+
+        c = self.cfg
+        return {
+            "tool": "ieha-emu",
+            "seed": c.seed,
+            "mode": c.mode,
+            "rate_hz": c.rate,
+            "nodes": list(link.engine.nodes),
+            "fd": link.spec.fd,
+            "params": plain(_per_node(c.params, c.nodes, link.engine.nodes)),
+            "firmware_params": plain(_per_node(c.firmware_params, c.nodes, link.engine.nodes)),
+            "faults": [f.to_dict() for f in c.faults],
+            "started_unix": time.time(),
+        }
 
     def finish(self) -> None:
+        for a in getattr(self, "announcements", ()):
+            a.remove()
         self.runner.close()
 
     def summary(self) -> dict[str, Any]:

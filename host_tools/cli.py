@@ -438,9 +438,12 @@ def _load_trace(path: str):
     from .traces import TraceError, load
 
     try:
-        return load(path)
+        trace = load(path)
     except TraceError as e:
         raise UsageError(str(e)) from None
+    for w in trace.warnings:  # a killed recording: readable up to its last flush, and said so
+        print(w, file=sys.stderr)
+    return trace
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

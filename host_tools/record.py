@@ -3,8 +3,10 @@
 The receive loop does nothing but ``bus.recv`` and a queue append; formatting and disk I/O run on the
 writer thread (:class:`host_tools.traces.BackgroundWriter`), so the socket is drained as fast as frames
 arrive. On udp_multicast the socket receive buffer is enlarged (8 MiB) to ride out scheduling hiccups of
-a shared machine. SIGINT/SIGTERM (or ``stop``) end the loop within one receive timeout (50 ms); the writer
-then drains the queue and closes the file, so the trace is complete and readable.
+a shared machine. SIGINT/SIGTERM (or ``stop``) end the loop within one receive timeout (50 ms); the frames
+the socket already holds (a recorder that fell behind on a loaded machine) are then read too, the writer
+drains its queue and closes the file: the trace is complete and readable. Killed (SIGKILL), the trace keeps
+everything up to the writer's last checkpoint, at most :data:`host_tools.traces.CHECKPOINT_S` old.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from .traces import BackgroundWriter, TraceHeader, TraceWriter
 
 RECV_TIMEOUT = 0.05
 RCVBUF = 8 << 20
+DRAIN_MAX = 1_000_000  # frames read from the socket after a stop; a bus that never pauses still ends
 
 
 def record(
@@ -52,8 +55,22 @@ def record(
     recv, put = bus.recv, writer.put
     if on_start is not None:
         on_start()
+    reason = "stopped"
     try:
-        while not stop.is_set():
+        while True:
+            if stop.is_set():
+                # what the kernel already received before the stop belongs to the recording
+                for _ in range(DRAIN_MAX if max_frames is None else max(0, max_frames - n)):
+                    msg = recv(0)
+                    if msg is None:
+                        break
+                    put(msg)
+                    n += 1
+                    counts[msg.arbitration_id] += 1
+                    t_last = msg.timestamp
+                    if t_first is None:
+                        t_first = msg.timestamp
+                break
             msg = recv(RECV_TIMEOUT)
             now = time.monotonic()
             if msg is not None:
@@ -67,12 +84,16 @@ def record(
                 if bar is not None and n % 1000 == 0:
                     bar.update(1000)
                 if max_frames is not None and n >= max_frames:
+                    reason = "max_frames"
                     break
             if duration is not None and now - t0 >= duration:
+                reason = "duration"
                 break
             if idle_timeout is not None and now - last_rx >= idle_timeout:
+                reason = "idle_timeout"
                 break
     finally:
+        header.extra["stop_reason"] = reason
         written = writer.close()
         if bar is not None:
             bar.close()
@@ -87,8 +108,18 @@ def record(
         "trace_span_s": span,
         "mean_rate_fps": n / span if span > 0 else 0.0,
         "ids": by_name,
+        "stop_reason": reason,
         "header": {"dbc_sha256": header.dbc_sha256, "bus": header.bus, "start_time": header.start_time_iso},
+        "emulators": [_identity(e) for e in header.emulators],
     }
+
+
+def _identity(e: dict[str, Any]) -> str:
+    params = "custom params" if e.get("params") else "default params"
+    return (
+        f"ieha-emu pid {e.get('pid')} nodes {e.get('nodes')} mode {e.get('mode')} "
+        f"seed {e.get('seed')}, {params}"
+    )
 
 
 def format_result(r: dict[str, Any]) -> str:
@@ -98,4 +129,6 @@ def format_result(r: dict[str, Any]) -> str:
         f"recorded {r['frames']} frames in {r['wall_s']:.2f} s ({r['mean_rate_fps']:.0f} frames/s) to "
         f"{r['path']}\n  {ids}{more}\n  header: DBC sha256 {str(r['header']['dbc_sha256'])[:16]}…, "
         f"started {r['header']['start_time']}"
+        + "".join(f"\n  emulator on the bus: {e}" for e in r.get("emulators", []))
+        + ("" if r.get("emulators") else "\n  no emulator announced itself on this bus (verify needs --seed)")
     )

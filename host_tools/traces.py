@@ -5,8 +5,14 @@ asammdf, optionally ``.gz``). The header (DBC sha256, bus, start time, frame cou
 closed cleanly) goes to a JSON sidecar ``<trace>.meta.json`` because most formats have no place for it;
 ``.asc`` also carries it in-band as a ``// ieha-header {...}`` comment line, which ASC readers skip.
 
-Truncation is detected where the format allows: a text trace whose last line has no newline, a BLF whose
-header records a larger file size, or fewer frames than the sidecar recorded.
+Truncation is detected where the format allows: a text trace whose last line has no newline (named by its
+line number), a BLF whose header records a larger file size, or fewer frames than the sidecar recorded.
+
+A recording survives SIGKILL: the writer flushes on a time budget (every :data:`CHECKPOINT_S`), each flush
+a whole number of frames (the file's buffer is larger than what a checkpoint holds, so the OS only sees
+our flushes), rewrites a BLF's file header and the sidecar with the frames flushed so far and
+``complete: false``; ``close()`` sets ``complete: true``. The header also carries the run identity of the
+emulators announced on the recorded bus (:mod:`dbc.runinfo`), which ``ieha-ctl verify`` uses by default.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import hashlib
+import io
 import json
 import logging
 import os
@@ -31,6 +38,9 @@ import numpy as np
 HEADER_TAG = "// ieha-header "
 META_SUFFIX = ".meta.json"
 TEXT_FORMATS = {".asc", ".log", ".csv", ".trc", ".txt"}
+CHECKPOINT_S = 0.05  # at most this much of a recording is lost to SIGKILL (plus the kernel's share)
+ANNOUNCE_POLL_S = 0.5  # how often a recorder looks for emulators announced on its bus
+FILE_BUFFER = 1 << 20  # larger than any checkpoint's worth of frames at 1 Mbit/s (~6 KiB)
 
 
 class TraceError(ValueError):
@@ -61,8 +71,10 @@ class TraceHeader:
     start_time_iso: str = ""
     tool: str = "ieha-ctl"
     format: str = ""
-    frames: int | None = None
-    complete: bool = False
+    frames: int | None = None  # complete: every frame; else frames flushed at the last checkpoint
+    complete: bool = False  # closed cleanly with every frame received written
+    flushed_unix: float | None = None  # wall time of the last checkpoint
+    emulators: list[dict[str, Any]] = field(default_factory=list)  # run identities seen on the bus
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -100,9 +112,10 @@ def _suffix(path: Path) -> str:
 
 
 class TraceWriter:
-    """A python-can writer plus our header; ``close()`` marks the trace complete."""
+    """A python-can writer plus our header; ``checkpoint()`` makes what was written durable, ``close()``
+    marks the trace complete."""
 
-    def __init__(self, path: str | Path, header: TraceHeader):
+    def __init__(self, path: str | Path, header: TraceHeader, *, announce: bool = True):
         self.path = Path(path)
         self.header = header
         header.format = _suffix(self.path)
@@ -119,7 +132,53 @@ class TraceWriter:
         self._numeric_channels = header.format in (".blf", ".asc")
         if header.format == ".asc" and hasattr(self.writer, "file"):
             self.writer.file.write(HEADER_TAG + header.to_json() + "\n")
+        self._rebuffer()
+        if isinstance(self.writer, can.SqliteWriter):  # its own thread commits; on our budget, not 5 s
+            self.writer.MAX_TIME_BETWEEN_WRITES = CHECKPOINT_S
+            self.writer.GET_MESSAGE_TIMEOUT = CHECKPOINT_S / 2
+        self._announce = announce and bool(header.bus)
+        self._seen: dict[str, dict[str, Any]] = {}
+        self._last_poll = -1e9
+        self.last_checkpoint = time.monotonic()
+        self._dirty = False
+        self._poll_announcements()
+        self.header.frames = 0
+        self.header.flushed_unix = time.time()
         self._write_meta()
+
+    def _rebuffer(self) -> None:
+        """Give the file a buffer no checkpoint fills, so the OS sees whole frames at our flushes only."""
+        f = getattr(self.writer, "file", None)
+        try:
+            if isinstance(f, io.TextIOWrapper) and isinstance(f.buffer, io.BufferedWriter):
+                enc = f.encoding
+                newline = "\r\n" if isinstance(self.writer, can.TRCWriter) else None
+                f.flush()
+                raw = f.detach().detach()
+                self.writer.file = io.TextIOWrapper(
+                    io.BufferedWriter(raw, FILE_BUFFER), encoding=enc, newline=newline
+                )
+            elif isinstance(f, io.BufferedWriter):
+                f.flush()
+                self.writer.file = io.BufferedWriter(f.detach(), FILE_BUFFER)
+        except (OSError, ValueError, AttributeError):  # an exotic file object: keep python-can's own
+            pass
+
+    def _poll_announcements(self) -> bool:
+        if not self._announce:
+            return False
+        from dbc import runinfo
+
+        self._last_poll = time.monotonic()
+        new = False
+        for info in runinfo.find(self.header.bus):
+            key = f"{info.get('pid')}:{info.get('started_unix')}"
+            if key not in self._seen:
+                self._seen[key] = info
+                new = True
+        if new:
+            self.header.emulators = list(self._seen.values())
+        return new
 
     def _write_meta(self) -> None:
         tmp = meta_path(self.path).with_suffix(".tmp")
@@ -132,11 +191,47 @@ class TraceWriter:
             msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
+        self._dirty = True
 
-    def close(self) -> None:
+    def _durable_frames(self) -> int:
+        if isinstance(self.writer, can.SqliteWriter):
+            return int(self.writer.num_frames)
+        return self.frames
+
+    def checkpoint(self) -> None:
+        """Flush every frame written so far to the OS, BLF header and sidecar included."""
+        w = self.writer
+        if isinstance(w, can.BLFWriter):
+            while w._buffer_size > 0 and not w.file.closed:
+                w._flush()
+            w.file.flush()
+            pos = w.file.tell()
+            w.file.seek(0)
+            w._write_header(pos)
+            w.file.seek(pos)
+            w.file.flush()
+        elif hasattr(w, "file") and hasattr(w.file, "flush"):
+            w.file.flush()
+        self.header.frames = self._durable_frames()
+        self.header.flushed_unix = time.time()
+        self._write_meta()
+        self._dirty = False
+        self.last_checkpoint = time.monotonic()
+
+    def maybe_checkpoint(self, now: float) -> None:
+        """Checkpoint when frames are pending for :data:`CHECKPOINT_S`, or a new emulator announced itself."""
+        if self._announce and now - self._last_poll >= ANNOUNCE_POLL_S and self._poll_announcements():
+            self._dirty = True
+        if self._dirty and now - self.last_checkpoint >= CHECKPOINT_S:
+            self.checkpoint()
+
+    def close(self, *, complete: bool = True) -> None:
+        """Close the file; ``complete`` False: the caller knows frames are missing (a write error)."""
+        self._poll_announcements()
         self.writer.stop()
         self.header.frames = self.frames
-        self.header.complete = True
+        self.header.complete = complete
+        self.header.flushed_unix = time.time()
         self._write_meta()
 
     def __enter__(self) -> TraceWriter:
@@ -166,22 +261,31 @@ class BackgroundWriter:
         self.queue.put(msg)
 
     def _run(self) -> None:
-        get, write, stop = self.queue.get, self.writer.write, self._STOP
+        get, write, stop, empty = self.queue.get, self.writer.write, self._STOP, queue.Empty
+        maybe_checkpoint, clock = self.writer.maybe_checkpoint, time.monotonic
         while True:
-            msg = get()
+            try:
+                msg = get(timeout=CHECKPOINT_S)
+            except empty:
+                msg = None
             if msg is stop:
                 return
-            if self.error is None:
+            if msg is not None and self.error is None:
                 try:
                     write(msg)
                 except BaseException as exc:  # keep draining; report at close
+                    self.error = exc
+            if self.error is None:
+                try:
+                    maybe_checkpoint(clock())
+                except BaseException as exc:
                     self.error = exc
 
     def close(self) -> int:
         """Flush, close and return the number of frames written; re-raises a write error as TraceError."""
         self.queue.put(self._STOP)
         self.thread.join()
-        self.writer.close()
+        self.writer.close(complete=self.error is None)
         if self.error is not None:
             raise TraceError(f"{self.writer.path}: write failed: {self.error}")
         return self.writer.frames
@@ -225,7 +329,7 @@ def _check_complete(path: Path, fmt: str) -> None:
                 raise TraceError(f"{path}: not a {fmt} trace (binary content)")
             f.seek(-1, os.SEEK_END)
             if f.read(1) != b"\n":
-                raise TraceError(f"{path}: truncated (last line incomplete)")
+                raise TraceError(f"{path}: truncated at line {_count_lines(path) + 1} (last line incomplete)")
     elif fmt == ".blf":
         try:
             reader = can.io.BLFReader(str(path))
@@ -239,6 +343,32 @@ def _check_complete(path: Path, fmt: str) -> None:
             raise TraceError(
                 f"{path}: truncated or not closed (BLF header says {recorded} bytes, file has {size})"
             )
+
+
+def _count_lines(path: Path) -> int:
+    n = 0
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            n += chunk.count(b"\n")
+    return n
+
+
+def _line_of_frame(path: Path, fmt: str, n: int) -> int | None:
+    """Line number of frame ``n`` (0-based) in a one-frame-per-line format, after its header lines."""
+    if fmt not in (".csv", ".log", ".trc"):
+        return None
+    head = 0
+    with contextlib.suppress(OSError), path.open("rb") as f:
+        for line in f:
+            s = line.strip()
+            if fmt == ".csv" and head == 0 and s.startswith(b"timestamp"):
+                head = 1
+                continue
+            if (fmt == ".trc" and s.startswith(b";")) or not s:
+                head += 1
+                continue
+            break
+    return head + n + 1
 
 
 def iter_frames(path: str | Path) -> Iterator[can.Message]:
@@ -274,32 +404,40 @@ def iter_frames(path: str | Path) -> Iterator[can.Message]:
         try:
             for msg in reader:
                 if bad_lines:
-                    raise TraceError(f"{path}: unreadable line after frame {n}: {bad_lines[0][:80]}")
+                    raise TraceError(f"{path}: {_where(path, fmt, n)}unreadable: {bad_lines[0][:80]}")
                 n += 1
                 yield msg
         except TraceError:
             raise
         except Exception as exc:
             raise TraceError(
-                f"{path}: not a valid {fmt} trace after frame {n} ({type(exc).__name__}: {exc})"
+                f"{path}: {_where(path, fmt, n)}not a valid {fmt} trace after frame {n} "
+                f"({type(exc).__name__}: {exc})"
             ) from None
         finally:
             reader.stop()
         if bad_lines:
-            raise TraceError(f"{path}: unreadable line after frame {n}: {bad_lines[0][:80]}")
+            raise TraceError(f"{path}: {_where(path, fmt, n)}unreadable: {bad_lines[0][:80]}")
         if n == 0:
             raise TraceError(f"{path}: no CAN frames (empty or not a CAN trace)")
     finally:
         can_log.removeHandler(handler)
 
 
+def _where(path: Path, fmt: str, n: int) -> str:
+    line = _line_of_frame(path, fmt, n)
+    return f"line {line}: " if line is not None else ""
+
+
 @dataclass
 class Trace:
-    """A loaded trace: the frames in file order, our header if any, and numpy columns for analysis."""
+    """A loaded trace: the frames in file order, our header if any, and numpy columns for analysis.
+    ``warnings``: one line each (a recording that was not closed), for the caller to print."""
 
     path: Path
     frames: list[can.Message]
     header: TraceHeader | None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -320,18 +458,24 @@ def load(path: str | Path, *, check_header: bool = True) -> Trace:
     path = Path(path)
     frames = list(iter_frames(path))
     header = read_header(path)
-    if (
-        check_header
-        and header is not None
-        and header.complete
-        and header.frames is not None
-        and len(frames) < header.frames
-    ):
-        raise TraceError(f"{path}: truncated: {len(frames)} frames, header recorded {header.frames}")
+    warnings: list[str] = []
+    if check_header and header is not None and header.frames is not None and len(frames) < header.frames:
+        what = "header recorded" if header.complete else "header recorded as flushed"
+        raise TraceError(f"{path}: truncated: {len(frames)} frames, {what} {header.frames}")
+    if header is not None and not header.complete and header.frames is not None:  # a sidecar, not ASC's
+        when = (
+            _dt.datetime.fromtimestamp(header.flushed_unix, _dt.UTC).strftime("%H:%M:%S.%f")[:-3]
+            if header.flushed_unix
+            else "?"
+        )
+        warnings.append(
+            f"warning: {path}: the recording was not closed (killed?); {len(frames)} frames read, "
+            f"{header.frames or 0} flushed by {when} UTC: frames after that were lost"
+        )
     ts = np.fromiter((m.timestamp for m in frames), dtype=float, count=len(frames))
     if not np.all(np.isfinite(ts)):
         raise TraceError(f"{path}: frame with a non-finite timestamp")
-    return Trace(path=path, frames=frames, header=header)
+    return Trace(path=path, frames=frames, header=header, warnings=warnings)
 
 
 def check_dbc(trace: Trace, fd: bool = False) -> str | None:
