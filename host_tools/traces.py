@@ -171,7 +171,7 @@ class TraceWriter:
 
         self._last_poll = time.monotonic()
         new = False
-        for info in runinfo.find(self.header.bus):
+        for info in runinfo.find(self.header.bus, since=self.header.start_time):
             key = f"{info.get('pid')}:{info.get('started_unix')}"
             if key not in self._seen:
                 self._seen[key] = info
