@@ -24,6 +24,7 @@ def _shell_lines() -> list[str]:
         for raw in block.splitlines():
             line = raw.split(" #", 1)[0].strip()
             for part in re.split(r";|&&|(?<!\S)&(?!\S)", line):
+                part = re.split(r"\s[>|]", part)[0]  # a redirection or pipe is the shell's, not ours
                 part = part.strip().rstrip("&").strip()
                 if part.startswith(("ieha-emu ", "ieha-ctl ")) and "…" not in part:
                     lines.append(part)
