@@ -162,3 +162,34 @@ def test_readme_recipes_run_as_written(tmp_path):
     assert (tmp_path / "jitter.png").stat().st_size > 0
     if skipped:
         pytest.skip(f"the machine could not hold the realtime recipe: {skipped}")
+
+
+def _doc_commands() -> list[str]:
+    lines = []
+    for _doc, _i, code in _blocks("bash"):
+        for raw in code.splitlines():
+            line = raw.split(" #", 1)[0].strip()
+            for part in re.split(r";|&&|(?<!\S)&(?!\S)", line):
+                part = re.split(r"\s[>|]", part)[0].strip().rstrip("&").strip()
+                if part.startswith(("ieha-emu ", "ieha-ctl ")) and "…" not in part:
+                    lines.append(part)
+    return lines
+
+
+DOC_COMMANDS = _doc_commands()
+
+
+@pytest.mark.parametrize("line", DOC_COMMANDS)
+def test_every_documented_command_line_parses(line):
+    """The recipes that need vcan, hardware or a scenario file cannot run here; their options still must."""
+    import shlex
+
+    from emulator.cli import build_parser as emu_parser
+    from host_tools.cli import build_parser as ctl_parser
+
+    argv = shlex.split(line)
+    parser = emu_parser() if argv[0] == "ieha-emu" else ctl_parser()
+    try:
+        parser.parse_args(argv[1:])
+    except SystemExit as e:
+        pytest.fail(f"documented command rejected by {argv[0]} (exit {e.code}): {line}")
