@@ -130,5 +130,5 @@ def format_result(r: dict[str, Any]) -> str:
         f"{r['path']}\n  {ids}{more}\n  header: DBC sha256 {str(r['header']['dbc_sha256'])[:16]}…, "
         f"started {r['header']['start_time']}"
         + "".join(f"\n  emulator on the bus: {e}" for e in r.get("emulators", []))
-        + ("" if r.get("emulators") else "\n  no emulator announced itself on this bus (verify needs --seed)")
+        + ("" if r.get("emulators") else "\n  no emulator run announced here: verify needs --seed, --params")
     )
