@@ -145,3 +145,14 @@ def test_setup_vcan_script_is_valid_bash_and_explains_itself() -> None:
     r = subprocess.run([str(SETUP_VCAN), "not a name"], capture_output=True, text=True, check=False,
                        timeout=30)
     assert r.returncode == 1 and "invalid interface name" in r.stderr
+
+
+def test_compose_services_can_write_a_fresh_out_owned_by_the_user() -> None:
+    """./out is a bind mount owned by whoever made it: the services run as ${IEHA_UID} (documented as
+    $(id -u)), and HOME and the caches are in /tmp, writable for any uid."""
+    for name, svc in _compose()["services"].items():
+        assert svc.get("user", "").startswith("${IEHA_UID"), name
+        env = svc.get("environment", {})
+        for k in ("HOME", "NUMBA_CACHE_DIR", "MPLCONFIGDIR"):
+            assert str(env.get(k, "")).startswith("/tmp"), (name, k)
+    assert "IEHA_UID=$(id -u)" in (DOCKER / "README.md").read_text()
