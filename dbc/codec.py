@@ -45,6 +45,7 @@ import cantools
 
 from .e2e import COUNTER_MODULO, Crc8, E2EReceiver, E2ESender
 from .fastcodec import EncodeError, FastMessage, compile_message
+from .ids import NODES  # noqa: F401  (dbc.codec.NODES: the node range, defined in dbc.ids)
 
 HERE = Path(__file__).resolve().parent
 DBC_CLASSIC = HERE / "ieha.dbc"
@@ -60,7 +61,7 @@ FUNCTIONS = (
     "ParamRequest",
     "Heartbeat",
 )
-NODES = range(1, 17)
+
 
 #: Factor from the DBC's unit to SI: value_SI = value_wire * factor. "degC" stays °C (architecture.md).
 UNIT_TO_SI: dict[str, float] = {

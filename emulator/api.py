@@ -41,8 +41,6 @@ from .app import Run, RunConfig, load_firmware_params, load_params
 from .buses import BusSpec, resolve
 from .faults import Fault, load_scenario, make_fault
 
-SYNC_ID = 0x080
-
 
 class _LockedEngine:
     """The runner's view of an Engine: ticks under a lock so state()/inject() from another thread see a

@@ -265,13 +265,21 @@ class Run:
             measured = 100.0 * wire / span if span > 0 else None
             for k, v in es["e2e_rejections"].items():
                 tot_rej[k] = tot_rej.get(k, 0) + v
+            rx = dict(es["rx"])
+            pre = link.rx_totals()  # handled before the Engine: own echoes, filtered, kernel drops
+            for k, v in pre.items():
+                rx[k] = rx.get(k, 0) + v
+            rx["frames"] = rx.get("frames", 0) + pre.get("own_echo", 0) + pre.get("filtered", 0)
             buses.append(
                 {
                     "bus": link.spec.as_dict(),
                     "nodes": es["nodes"],
                     "ticks": es["ticks"],
                     "sync": es["sync"],
-                    "rx": es["rx"],
+                    "rx": rx,
+                    "rx_filter": link.rxp.method if link.rxp is not None else None,
+                    "rcvbuf_bytes": link.rcvbuf,
+                    "foreign_on_own_id": es.get("foreign_on_own_id", {}),
                     "tx": es["tx"],
                     "e2e_rejections": es["e2e_rejections"],
                     "faults": es["faults"],
@@ -291,6 +299,7 @@ class Run:
             "ticks": ticks,
             "slots": r.slots,
             "overruns": r.schedule.overruns if r.schedule is not None else 0,
+            "first_deadline_ns": r.schedule.start_ns if r.schedule is not None else None,  # CLOCK_MONOTONIC
             "rt_throttled": r.rt_throttled,
             "stop_latency_ms": (r.ended_ns - r.stop_requested_ns) / 1e6
             if r.stop_requested_ns is not None and r.ended_ns
@@ -331,7 +340,17 @@ class Run:
                 f"  tx lateness   {pct(s['tx_lateness_us'])} (frames due {s['tx_phase_us']:g} µs after "
                 f"the deadline; {s['tx_phase_missed']} ticks computed past it)"
             )
+        for w in s.get("workers") or []:
+            if w.get("died"):
+                lines.append(f"  worker {w['worker']}: DIED (exit {w['exit_code']}): {'; '.join(w['buses'])}")
+            else:
+                lines.append(
+                    f"  worker {w['worker']} (pid {w['pid']}): {w['ticks']} ticks, {w['overruns']} overruns, "
+                    f"compute {pct(w['compute_us'])}" + (f", error: {w['error']}" if w.get("error") else "")
+                )
         for b in s["buses"]:
+            if b.get("died"):
+                continue
             rx, tx = b["rx"], b["tx"]
             other = {k: v for k, v in rx.items() if k not in ("frames",)}
             lines.append(
@@ -339,6 +358,18 @@ class Run:
                 f"({', '.join(f'{k} {v}' for k, v in sorted(other.items())) or 'none'}), "
                 f"tx {tx.get('frames', 0)}"
             )
+            spoofed = b.get("foreign_on_own_id") or {}
+            if spoofed:
+                lines.append(
+                    "  warning: frames on the transmit IDs of "
+                    + ", ".join(f"node {n} ({v})" for n, v in spoofed.items())
+                    + " that this emulator did not send: a second device with the same node ID, or a spoofer"
+                )
+            if b["rx"].get("kernel_dropped"):
+                lines.append(
+                    f"  warning: the kernel dropped {b['rx']['kernel_dropped']} frames for this bus's socket "
+                    "(receive buffer full: the loop fell behind)"
+                )
             rej = b["e2e_rejections"]
             lines.append(f"  E2E rejections: {', '.join(f'{k} {v}' for k, v in rej.items()) or 'none'}")
             load = b["bus_load_pct"]

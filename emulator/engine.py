@@ -13,8 +13,10 @@ state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` i
   out_of_range, nan, malformed) is counted and passed to the firmware, whose E2E monitor counts them.
 * ``ParamRequest`` for a hosted node: passed to the firmware; answered by ``ParamResponse`` this tick.
 * ``SYNC``: counted (the lockstep runner ticks on it; its arrival closes the tick's command window).
-* Anything else is counted and ignored: our own frames echoed back (udp_multicast loops them), other
-  nodes' frames, unknown IDs, malformed frames.
+* Anything else is counted and ignored: other nodes' frames, unknown IDs, malformed frames, and frames on
+  a hosted node's own transmit IDs (``rx.foreign_on_own_id``, per node in :meth:`Engine.summary`): the
+  runner removes our own echoes by what it sent before they get here, so such a frame came from someone
+  else — a second device with the same node ID or a spoofer.
 
 Transmit side: the frames due this tick on the DBC's cycle times — Feedback every ``FeedbackRateDivider``
 ticks (a device parameter, writable over the bus), Diagnostics every ``GenMsgCycleTime`` (10 ms) and
@@ -40,6 +42,7 @@ import can
 import numpy as np
 
 from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError, Reason
+from dbc.ids import is_function
 from firmware_model.device import DeviceBatch, NodeInput
 from firmware_model.device_params import ParamRequest
 from firmware_model.params import IEHAParams
@@ -53,7 +56,7 @@ TX_FUNCTIONS = ("Emergency", "Feedback", "Diagnostics", "ParamResponse", "Heartb
 _CODECS: dict[bool, Codec] = {}
 
 # What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
-_RX_ECHO, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
+_RX_OWN, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
 _RX_CODE = {"Command": _RX_COMMAND, "ParamRequest": _RX_PARAM, "Sync": _RX_SYNC}
 _REASONS = {str(r): str(r) for r in Reason}
 # Encoder kinds: compiled SI encoder without / with E2E (payload-integer CRC); anything else via the codec.
@@ -132,6 +135,7 @@ class Engine:
         self.faults: list[Fault] = list(faults or [])
         self.rng = np.random.default_rng([self.seed, 0xFA17])
         self.counters = Counters()
+        self.foreign_on_own_id: Counters = Counters()  # per hosted node: frames on its TX IDs not ours
         self.tick_count = 0  # ticks run so far; the device tick of the last one is tick_count - 1
         self.sync_count = 0
         self.last_sync_counter: int | None = None
@@ -197,7 +201,7 @@ class Engine:
         for info in self.codec.messages():
             fid, fn, node = info.frame_id, info.function, info.node
             if fid in self._own_ids:
-                route[fid] = (_RX_ECHO, node)
+                route[fid] = (_RX_OWN, node)
             elif fn not in RX_FUNCTIONS:
                 route[fid] = (_RX_DEVICE, node)
             elif fn != "Sync" and node not in hosted:
@@ -344,7 +348,7 @@ class Engine:
         c = self.counters
         tin, route, cache = self._tin, self._route, self._wire_cache
         refresh = self.WIRE_REFRESH
-        n_frames = n_echo = n_foreign = n_other = n_cmd = 0
+        n_frames = n_own = n_foreign = n_other = n_cmd = 0
         wire = 0
         for msg in frames_in:
             try:
@@ -355,9 +359,9 @@ class Engine:
                 continue
             n_frames += 1
             r = None if ext else route.get(aid)
-            if r is not None and r[0] == _RX_ECHO:
-                n_echo += 1  # udp_multicast loops our frames back; already counted as sent
-                continue
+            if r is not None and r[0] == _RX_OWN:
+                n_own += 1  # not our echo (the runner drops those): a duplicate node or a spoofer
+                self.foreign_on_own_id[r[1]] += 1
             try:  # wire_ns, inlined; a frame python-can cannot even describe has none
                 key = (msg.arbitration_id, msg.is_fd, len(msg.data))
                 entry = cache.get(key)
@@ -372,6 +376,8 @@ class Engine:
                 n_foreign += 1
                 continue
             kind = r[0]
+            if kind == _RX_OWN:
+                continue
             if kind == _RX_COMMAND:
                 node = r[1]
                 res = self._decode(msg, r)
@@ -404,8 +410,8 @@ class Engine:
         if n_frames:
             c["rx.frames"] += n_frames
             self.rx_wire_ns += wire
-            if n_echo:
-                c["rx.own_echo"] += n_echo
+            if n_own:
+                c["rx.foreign_on_own_id"] += n_own
             if n_foreign:
                 c["rx.foreign"] += n_foreign
             if n_other:
@@ -582,7 +588,7 @@ class Engine:
         if not active:
             if self._corrupt_counter:
                 for _, msg in frames:
-                    if 0x180 < msg.arbitration_id <= 0x190 and msg.data:
+                    if is_function(msg.arbitration_id, "Feedback") and msg.data:
                         self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
             return frames
         c = self.counters
@@ -693,6 +699,7 @@ class Engine:
             "tx": c.sub("tx"),
             "e2e_rejections": {k: v for k, v in c.sub("rx.rejected").items()},
             "faults": self._fault_summary(),
+            "foreign_on_own_id": dict(sorted(self.foreign_on_own_id.items())),
             "tx_wire_s": self.tx_wire_ns / 1e9,
             "rx_wire_s": self.rx_wire_ns / 1e9,
         }

@@ -47,6 +47,8 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
+from dbc.ids import SYNC_ID, is_function
+
 if TYPE_CHECKING:  # imported lazily at run time: the plugin loads in every pytest session
     import can
 
@@ -62,7 +64,6 @@ TRACE_POLICIES = ("failed", "always", "never")
 #: Device states and fault codes (the DBC value tables; firmware_model.types holds the same numbers).
 BOOT, DISABLED, ENABLED, FAULT = 0, 1, 2, 3
 MODE_DISABLED, MODE_SPOOL, MODE_CURRENT = 0, 1, 2
-SYNC_ID = 0x080
 MAX_KEPT_FRAMES = 500_000  # in memory for the plot (~2 min of one joint at 1 kHz); the file has them all
 UDP_PORT_RANGE = (20000, 32768)  # below Linux's ephemeral range (32768-60999): no race with outgoing sockets
 
@@ -462,7 +463,7 @@ def trace_series(frames: Sequence[can.Message], fd: bool = False, rate: float = 
     codec = shared_codec(fd)
     mod = _tick_modulus(codec)
     t0 = frames[0].timestamp if frames else 0.0
-    have_fb = any(0x181 <= m.arbitration_id <= 0x190 for m in frames)
+    have_fb = any(is_function(m.arbitration_id, "Feedback") for m in frames)
     nodes: dict[int, dict[str, list[float]]] = {}
     last_raw: dict[int, int] = {}
     unwrapped: dict[int, int] = {}

@@ -32,6 +32,10 @@ from typing import Any, TextIO
 
 import can
 
+from dbc.bus import enlarge_receive_buffer
+from dbc.ids import SYNC_ID, device_rx_ids, device_tx_ids
+from dbc.rxfilter import RxPath
+
 from . import clock as clk
 from .buses import BusError, BusSpec, open_bus
 from .metrics import Counters, TickMetrics
@@ -42,7 +46,7 @@ try:
 except ImportError:  # pragma: no cover - python-can always ships it
     VirtualBus = None
 
-SYNC_ID = 0x080
+RCVBUF = 8 << 20  # ~1 s of a full classic bus (8 000 frames/s at ~1 KiB of socket memory each)
 MAX_SEND_ERRORS = 20  # consecutive send failures that mean the bus is gone (a full queue is not)
 
 
@@ -120,9 +124,45 @@ class Link:
     send_errors: int = 0
     attempts: int = 0  # failed reopen attempts since the bus was lost
     virtual: bool = False  # python-can's VirtualBus, open and unfiltered: cheap send and drain (fast mode)
+    rxp: RxPath | None = None  # acceptance filter and echo bookkeeping of the open bus
+    rx_counts: Counters = field(default_factory=Counters)  # of buses closed since (own_echo, filtered, ...)
+    rcvbuf: int | None = None  # receive buffer granted [bytes]
 
     def name(self) -> str:
         return self.spec.describe()
+
+    def attach(self) -> None:
+        """Receive filter and buffer on the just-opened bus: exactly the IDs the nodes consume, plus their
+        own transmit IDs (a frame there that we did not send is a duplicate node or a spoofer)."""
+        bus = self.bus
+        self.virtual = _is_virtual(bus)
+        nodes = self.engine.nodes
+        self.rxp = RxPath(bus, device_rx_ids(nodes) | device_tx_ids(nodes))
+        try:
+            self.rcvbuf = enlarge_receive_buffer(bus, RCVBUF)
+        except OSError:
+            self.rcvbuf = None
+
+    def detach(self) -> None:
+        """Fold the closing bus's receive counts into the link's totals."""
+        rxp, self.rxp = self.rxp, None
+        if rxp is not None:
+            self.rx_counts.update(self._rxp_counts(rxp))
+
+    @staticmethod
+    def _rxp_counts(rxp: RxPath) -> dict[str, int]:
+        out = {"own_echo": rxp.own_echo, "filtered": rxp.discarded}
+        drops = rxp.drops()
+        if drops is not None:
+            out["kernel_dropped"] = drops
+        return out
+
+    def rx_totals(self) -> dict[str, int]:
+        """Frames handled before the Engine: own echoes, filtered out, dropped by the kernel (full buffer)."""
+        tot = Counters(self.rx_counts)
+        if self.rxp is not None:
+            tot.update(self._rxp_counts(self.rxp))
+        return dict(tot)
 
 
 class Runner:
@@ -163,6 +203,7 @@ class Runner:
         self.stop = stop or threading.Event()
         self.on_tick = on_tick
         self.schedule: Schedule | None = None
+        self.start_at_ns: int | None = None  # realtime: CLOCK_MONOTONIC time of slot 0 (workers agree on it)
         self._tx: list[tuple[int, int, Link, can.Message]] = []
         self._seq = itertools.count()
         self.started_ns = 0
@@ -177,11 +218,12 @@ class Runner:
         for link in self.links:
             if link.bus is None:
                 link.bus = link.opener(link.spec)
-            link.virtual = _is_virtual(link.bus)
+            link.attach()
 
     def close(self) -> None:
         for link in self.links:
             if link.bus is not None:
+                link.detach()
                 with contextlib.suppress(Exception):
                     link.bus.shutdown()
                 link.bus = None
@@ -194,6 +236,7 @@ class Runner:
             print(f"ieha-emu: bus {link.name()} failed ({why}); retrying", file=self.log, flush=True)
         try:
             if link.bus is not None:
+                link.detach()
                 link.bus.shutdown()
         except Exception:
             pass
@@ -217,7 +260,7 @@ class Runner:
             link.backoff_s = min(link.backoff_s * 2, 1.0)
             link.retry_at_ns = now + int(link.backoff_s * 1e9)
             return
-        link.virtual = _is_virtual(link.bus)
+        link.attach()
         down = (now - link.lost_since_ns) / 1e9
         print(f"ieha-emu: bus {link.name()} back after {down:.2f} s", file=self.log, flush=True)
         link.counters["bus.recovered"] += 1
@@ -240,6 +283,9 @@ class Runner:
             self._lost(link, f"receive: {e}")
             return None
         if msg is not None:
+            rxp = link.rxp
+            if rxp is not None and rxp.echoes and rxp.is_echo(msg):
+                return msg  # our own send looped back (counted by rxp)
             link.rx.append(msg)
             if (
                 self.mode == "lockstep"
@@ -256,8 +302,11 @@ class Runner:
             return
         bus = link.bus
         try:
-            if bus.__class__ is VirtualBus and link.virtual:
+            rxp = link.rxp
+            if bus.__class__ is VirtualBus and link.virtual and not (rxp is not None and rxp.echoes):
                 virtual_send(bus, msg, 0.005)
+            elif rxp is not None:
+                rxp.send(msg, 0.005)
             else:
                 bus.send(msg, timeout=0.005)
             link.send_errors = 0
@@ -291,7 +340,13 @@ class Runner:
             self._flush_due()
         for link in self.links:
             bus = link.bus
-            if link.virtual and bus.__class__ is VirtualBus and bus._open and bus._filters is None:
+            if (
+                link.virtual
+                and bus.__class__ is VirtualBus
+                and bus._open
+                and bus._filters is None
+                and not (link.rxp is not None and link.rxp.echoes)
+            ):
                 q = bus.queue
                 pending, get, rx = q.queue, q.get_nowait, link.rx
                 while pending:
@@ -400,7 +455,8 @@ class Runner:
         gc.collect()
         gc.freeze()  # start-up objects (model, codec, numba) never again scanned by a collection in the loop
         fifo = is_fifo()
-        sched = self.schedule = Schedule(self.period_ns, time.monotonic_ns() + self.period_ns)
+        first = self.start_at_ns if self.start_at_ns is not None else time.monotonic_ns() + self.period_ns
+        sched = self.schedule = Schedule(self.period_ns, first)
         last_sleep_ns = time.monotonic_ns()
         while not self._done(self.metrics.n):
             deadline = sched.deadline_ns

@@ -19,10 +19,13 @@ from typing import Any
 import can
 import numpy as np
 
+from dbc.ids import FUNCTION_BASE, SYNC_ID, frame_id, is_function
+
 from .engine import Engine
 from .faults import Fault
 
-SYNC_ID = 0x080
+_FEEDBACK = FUNCTION_BASE["Feedback"]
+_COMMAND = FUNCTION_BASE["Command"]
 
 
 def split_ticks(
@@ -42,9 +45,9 @@ def split_ticks(
     frames = list(frames)
     if split == "feedback" and node is None:
         fb = [
-            m.arbitration_id - 0x180
+            m.arbitration_id - _FEEDBACK
             for m in frames
-            if 0x181 <= m.arbitration_id <= 0x190 and not m.is_extended_id
+            if is_function(m.arbitration_id, "Feedback") and not m.is_extended_id
         ]
         if not fb:
             raise ValueError("split='feedback': the trace holds no Feedback frame")
@@ -57,7 +60,7 @@ def split_ticks(
             cur.append(m)
             ticks.append(cur)
             cur = []
-        elif split == "feedback" and m.arbitration_id == 0x180 + (node or 0):
+        elif split == "feedback" and m.arbitration_id == _FEEDBACK + (node or 0):
             ticks.append(cur)
             cur = []
         else:
@@ -110,9 +113,9 @@ def replay_commands(
     if nodes is None:
         nodes = sorted(
             {
-                m.arbitration_id - 0x200
+                m.arbitration_id - _COMMAND
                 for m in frames
-                if not m.is_extended_id and 0x201 <= m.arbitration_id <= 0x210
+                if not m.is_extended_id and is_function(m.arbitration_id, "Command")
             }
         )
         if not nodes:
@@ -165,7 +168,7 @@ def commands_from_frames(
 
     codec = Codec(fd=fd)
     rx = E2EReceiver(max_counter_delta)
-    cid = 0x200 + node
+    cid = frame_id("Command", node)
     groups, _ = split_ticks(frames, split)
     cmds: list[dict[str, float] | None] = []
     rejs: list[list[str]] = []

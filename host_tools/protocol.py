@@ -9,36 +9,20 @@ from __future__ import annotations
 from functools import cache
 from pathlib import Path
 
-FUNCTION_BASE = {
-    "Emergency": 0x080,
-    "Feedback": 0x180,
-    "Command": 0x200,
-    "Diagnostics": 0x280,
-    "ParamResponse": 0x580,
-    "ParamRequest": 0x600,
-    "Heartbeat": 0x700,
-}
-SYNC_ID = 0x080
-MAX_NODE = 16
-#: Functions the robot side sends; ``replay --only-commands`` and ``verify`` keep exactly these.
-HOST_FUNCTIONS = frozenset({"Sync", "Command", "ParamRequest"})
+# The ID scheme itself is dbc.ids' (one home for protocol facts); re-exported for host_tools.
+# HOST_FUNCTIONS: what the robot side sends (``replay --only-commands`` and ``verify`` keep these).
+from dbc.ids import FUNCTION_BASE, HOST_FUNCTIONS, MAX_NODE, SYNC_ID, classify, frame_id
 
-
-def classify(arbitration_id: int) -> tuple[str, int] | None:
-    """(function, node) for an IEHA frame ID, ("Sync", 0) for SYNC, None for a foreign ID."""
-    if arbitration_id == SYNC_ID:
-        return "Sync", 0
-    for function, base in FUNCTION_BASE.items():
-        node = arbitration_id - base
-        if 1 <= node <= MAX_NODE:
-            return function, node
-    return None
-
-
-def frame_id(function: str, node: int) -> int:
-    if function == "Sync":
-        return SYNC_ID
-    return FUNCTION_BASE[function] + node
+__all__ = [
+    "FUNCTION_BASE",
+    "HOST_FUNCTIONS",
+    "MAX_NODE",
+    "SYNC_ID",
+    "classify",
+    "cycle_time",
+    "frame_id",
+    "id_name",
+]
 
 
 def id_name(arbitration_id: int) -> str:
