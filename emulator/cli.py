@@ -32,6 +32,18 @@ _nonneg_int = cli_types.nonneg_int
 _nodes = cli_types.nodes
 
 
+def _workers(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or auto, got {text!r}")
+    return n
+
+
 def add_bus_options(p: argparse.ArgumentParser) -> None:
     """python-can's bus options (shared with ``ieha-ctl``, :mod:`dbc.bus`) and the emulator's ``--bus``."""
     from .buses import add_bus_arguments
@@ -114,6 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=10.0,
         help="exit 1 if a lost bus is not back within S seconds (default 10)",
     )
+    r.add_argument(
+        "--workers",
+        type=_workers,
+        default=None,
+        metavar="N|auto",
+        help="run the buses in N processes (auto: one per bus, at most one per CPU), all ticking on the "
+        "same CLOCK_MONOTONIC deadlines; one merged summary (default: one process)",
+    )
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     r.add_argument("-q", "--quiet", action="store_true", help="no per-run banner, summary only")
     d = sub.add_parser(
@@ -149,6 +169,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .app import build_run
     from .buses import BusError
     from .runner import BusLost
+
+    if args.workers not in (None, 1):
+        return cmd_run_workers(args)
 
     try:
         run = build_run(args)
@@ -203,6 +226,50 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(summary, default=_jsonable), flush=True)
     else:
         for line in run.summary_lines(summary):
+            print(line, file=log, flush=True)
+    return code
+
+
+def cmd_run_workers(args: argparse.Namespace) -> int:
+    """``--workers``: the buses in several processes (:mod:`emulator.workers`)."""
+    from .app import Run, config_from_args
+    from .buses import BusError
+    from .workers import WorkerError, resolve_workers, run_workers
+
+    try:
+        cfg = config_from_args(args)
+        n = resolve_workers(args.workers, len(cfg.buses or []))
+    except (ValueError, OSError, BusError) as e:
+        raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    if n == 1:
+        args.workers = None
+        return cmd_run(args)
+    log = sys.stderr
+    if not args.quiet:
+        print(f"ieha-emu: {len(cfg.buses or [])} buses in {n} worker processes", file=log, flush=True)
+    try:
+        code, summary = run_workers(cfg, n, quiet=args.quiet, csv=args.csv, log=log)
+    except WorkerError as e:
+        print(f"ieha-emu: error: {e}", file=log, flush=True)
+        return e.code
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.metrics:
+        from .metrics import write_json
+
+        try:
+            write_json(summary, args.metrics)
+        except OSError as e:
+            print(f"ieha-emu: error: cannot write metrics {args.metrics}: {e}", file=log)
+            code = code or EXIT_RUNTIME
+    if args.json:
+        import json
+
+        from .metrics import _jsonable
+
+        print(json.dumps(summary, default=_jsonable), flush=True)
+    else:
+        for line in Run.summary_lines(summary):
             print(line, file=log, flush=True)
     return code
 
