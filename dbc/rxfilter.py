@@ -38,7 +38,7 @@ from .ids import can_filters
 
 SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)  # Linux >= 4.12; index 8 of the u32 array: drops
 SK_MEMINFO_DROPS = 8
-ECHO_WINDOW_NS = 2_000_000_000  # an echo not seen by then was dropped; forget it
+ECHO_WINDOW_NS = 10_000_000_000  # an echo not read by then was dropped by the kernel (counted); forget it
 ECHO_MAX_PENDING = 1 << 16
 
 # python-can's pack_message writes an 11-entry map: timestamp (float64), then arbitration_id, then

@@ -47,8 +47,6 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
-from dbc.ids import SYNC_ID, is_function
-
 if TYPE_CHECKING:  # imported lazily at run time: the plugin loads in every pytest session
     import can
 
@@ -459,6 +457,7 @@ def trace_series(frames: Sequence[can.Message], fd: bool = False, rate: float = 
     Feedback seen before it (the tick it takes effect). Without Feedback, the frame timestamps are used.
     """
     from dbc.codec import Decoded
+    from dbc.ids import is_function
 
     codec = shared_codec(fd)
     mod = _tick_modulus(codec)
@@ -725,6 +724,8 @@ class IEHAClient:
     def _wait_echo(self, sync: can.Message) -> None:
         """udp_multicast loops our own frames back: once our SYNC is in our socket, the kernel has put it
         (and the commands sent before it) into the emulator's socket too, so its next tick takes them."""
+        from dbc.ids import SYNC_ID
+
         end = time.monotonic() + self.timeout
         data = bytes(sync.data)
         while True:
