@@ -48,7 +48,9 @@ from firmware_model.device_params import ParamRequest
 from firmware_model.params import IEHAParams
 
 from . import bustiming
-from .faults import DEVICE_FAULTS, Fault
+from .fault_effects import TxFrame
+from .fault_effects import effect as fault_effect
+from .faults import Fault
 from .metrics import Counters
 
 RX_FUNCTIONS = ("Command", "ParamRequest", "Sync")
@@ -531,16 +533,13 @@ class Engine:
 
     # ------------------------------------------------------------------ faults
     def _fault_split(self) -> None:
-        """Device-side and transmit-side fault lists (in scenario order), so that a tick with no fault in a
-        family does not look at the others."""
-        self._dev_faults = [f for f in self.faults if f.type in DEVICE_FAULTS]
-        self._txf = [f for f in self.faults if f.type not in DEVICE_FAULTS]
+        """The effects of the fault windows (:mod:`emulator.fault_effects`), device-side and transmit-side
+        (in scenario order), so that a tick with no fault in a family does not look at the others."""
+        effects = [fault_effect(f) for f in self.faults]
+        self._dev_faults = [e for e in effects if e.device]
+        self._txf = [e for e in effects if not e.device]
         self._corrupt_counter = any(f.type == "corrupt_counter" for f in self.faults)
         self._n_faults = len(self.faults)
-
-    def _active(self, k: int, types: Iterable[str]) -> list[Fault]:
-        ts = set(types)
-        return [f for f in self.faults if f.type in ts and f.active(k)]
 
     def _apply_device_faults(self, k: int, tin: dict[int, Any]) -> None:
         """Write this tick's plant/sensor fault modifiers and external forces (reset when inactive)."""
@@ -560,28 +559,13 @@ class Engine:
             sensors.bias[ch][:] = 0.0
             sensors.noise[ch][:] = 0.0
             sensors.stuck[ch][:] = False
+        c = self.counters
         for f in active:
-            p = f.params
+            key = f"faults.{f.type}.active_ticks"
             for n in self.nodes:
-                if not f.applies(n):
-                    continue
-                i = dev.index(n)
-                t = f.type
-                if t == "external_force":
-                    tin[n].f_ext = (tin[n].f_ext or 0.0) + f.force(k, self.rate)
-                elif t == "leakage":
-                    plant.leak_factor[i] *= p["factor"]
-                elif t == "supply_loss":
-                    plant.supply_factor[i] = min(plant.supply_factor[i], p["factor"])
-                elif t == "stuck_spool":
-                    plant.spool_stuck[i] = True
-                elif t == "sensor_bias":
-                    sensors.bias[p["sensor"]][i] += p["value"]
-                elif t == "sensor_noise":
-                    sensors.noise[p["sensor"]][i] = max(sensors.noise[p["sensor"]][i], p["std"])
-                elif t == "sensor_stuck":
-                    sensors.stuck[p["sensor"]][i] = True
-                self.counters[f"faults.{t}.active_ticks"] += 1
+                if f.applies(n):
+                    f.apply_device(self, k, n, dev.index(n), tin)
+                    c[key] += 1
 
     def _tx_faults(self, k: int, frames: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
         active = [f for f in self._txf if f.active(k)]
@@ -591,60 +575,31 @@ class Engine:
                     if is_function(msg.arbitration_id, "Feedback") and msg.data:
                         self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
             return frames
-        c = self.counters
-        rng = self.rng
+        first = [f for f in active if not f.late]
+        late = [f for f in active if f.late]
         out: list[tuple[int, can.Message]] = []
         for off, msg in frames:
             function, node = self._node_of[msg.arbitration_id]
-            keep = True
-            copies = 0
-            corrupted_counter = False
-            for f in active:
-                if not f.applies(node):
-                    continue
-                p = f.params
-                t = f.type
-                if t == "heartbeat_stop" and function == "Heartbeat":
-                    keep = False
-                    c["faults.heartbeat_stop.suppressed"] += 1
-                elif function != "Feedback":
-                    continue
-                elif t == "drop_feedback" and rng.random() < p["probability"]:
-                    keep = False
-                    c["faults.drop_feedback.dropped"] += 1
-                elif t == "duplicate_feedback" and rng.random() < p["probability"]:
-                    copies += p["copies"]
-                    c["faults.duplicate_feedback.duplicated"] += p["copies"]
-                elif t == "delay_feedback" and rng.random() < p["probability"]:
-                    if p["delay_ticks"] is not None:
-                        off += p["delay_ticks"] * self.period_ns
-                    else:
-                        off += round(p["delay_us"] * 1000)
-                    c["faults.delay_feedback.delayed"] += 1
-                elif t in ("corrupt_crc", "corrupt_counter") and rng.random() < p["probability"]:
-                    msg = self._corrupt(msg, t)
-                    corrupted_counter |= t == "corrupt_counter"
-                    c[f"faults.{t}.corrupted"] += 1
-            for f in active:
-                if (
-                    f.type == "tx_jitter"
-                    and f.applies(node)
-                    and (f.params["functions"] is None or function in f.params["functions"])
-                ):
-                    off += self._jitter_ns(f.params)
-                    c["faults.tx_jitter.jittered"] += 1
-            if not keep:
+            fr = TxFrame(function, node, off, msg)
+            for f in first:
+                if f.applies(node):
+                    f.apply_frame(self, k, fr)
+            for f in late:
+                if f.applies(node):
+                    f.apply_frame(self, k, fr)
+            if not fr.keep:
                 continue
+            msg = fr.msg
             if function == "Feedback" and msg.data:
                 self._wire_counter.setdefault(msg.arbitration_id, msg.data[1] & 0x0F)
-                if not corrupted_counter:
+                if not fr.corrupted_counter:
                     self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
-            self._place(out, k, off, msg)
-            for _ in range(copies):
+            self._place(out, k, fr.off, msg)
+            for _ in range(fr.copies):
                 self._place(
                     out,
                     k,
-                    off,
+                    fr.off,
                     can.Message(
                         arbitration_id=msg.arbitration_id,
                         data=bytes(msg.data),
@@ -661,32 +616,6 @@ class Engine:
             heapq.heappush(self._held, (k + ticks, next(self._seq), rest, msg))
         else:
             out.append((off, msg))
-
-    def _jitter_ns(self, p: dict[str, Any]) -> int:
-        d = p["distribution"]
-        if d == "uniform":
-            us = self.rng.uniform(p["low_us"], p["high_us"])
-        elif d == "normal":
-            us = self.rng.normal(p["mean_us"], p["std_us"])
-        else:
-            us = self.rng.exponential(p["mean_us"]) if p["mean_us"] > 0 else 0.0
-        return max(0, round(us * 1000))
-
-    def _corrupt(self, msg: can.Message, kind: str) -> can.Message:
-        data = bytearray(msg.data)
-        if kind == "corrupt_crc":
-            data[0] ^= int(self.rng.integers(1, 256))
-        else:  # frozen counter: repeat the last one that went on the wire, with a CRC right for it
-            last = self._wire_counter.get(msg.arbitration_id, (data[1] - 1) & 0x0F)
-            data[1] = (data[1] & 0xF0) | last
-            data[0] = self.codec.crc.frame_crc(msg.arbitration_id, bytes(data))
-        return can.Message(
-            arbitration_id=msg.arbitration_id,
-            data=bytes(data),
-            is_extended_id=False,
-            is_fd=msg.is_fd,
-            bitrate_switch=msg.bitrate_switch,
-        )
 
     # ------------------------------------------------------------------ results
     def summary(self) -> dict[str, Any]:
