@@ -41,8 +41,9 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError, Reason
+from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError
 from dbc.ids import is_function
+from dbc.routes import rx_route, tx_route
 from firmware_model.device import DeviceBatch, NodeInput
 from firmware_model.device_params import ParamRequest
 from firmware_model.params import IEHAParams
@@ -60,9 +61,6 @@ _CODECS: dict[bool, Codec] = {}
 # What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
 _RX_OWN, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
 _RX_CODE = {"Command": _RX_COMMAND, "ParamRequest": _RX_PARAM, "Sync": _RX_SYNC}
-_REASONS = {str(r): str(r) for r in Reason}
-# Encoder kinds: compiled SI encoder without / with E2E (payload-integer CRC); anything else via the codec.
-_ENC_PLAIN, _ENC_E2E, _ENC_CODEC = range(3)
 _EMPTY: tuple = ()
 _TX_ORDER = ("Emergency", "ParamResponse", "Feedback", "Diagnostics", "Heartbeat")  # per node, as _encode
 
@@ -96,10 +94,9 @@ class Engine:
 
     The per-frame work is precomputed at construction (why: at 1 kHz × 16 nodes every µs of bookkeeping
     per frame is 1.6 % of a core): each received standard ID maps to what it is for this Engine and, for
-    Command and SYNC, to its compiled SI decoder with CRC and E2E receiver; each transmitted (function,
-    node) to its compiled SI encoder. Frames the compiled path cannot take (remote/error frames, a wrong
-    length, an unusual data type, a profile whose frame needs the codec's general path) go through
-    ``dbc.codec`` itself, so every verdict and every byte is the codec's.
+    Command and SYNC, to the codec's compiled route with that node's E2E receiver; each transmitted
+    (function, node) to its compiled route with the E2E sender (:mod:`dbc.routes`: frames the compiled path
+    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's).
     """
 
     def __init__(
@@ -194,10 +191,7 @@ class Engine:
         return int(sig.maximum) + 1
 
     def _rx_routes(self) -> dict[int, tuple]:
-        """Standard ID -> (kind, node, function, length, crc_int, crc_const, compiled SI decoder, receiver).
-
-        The decoder is None where the codec's general path must decode (no compiled SI decoder, or an
-        E2E frame without the payload-integer CRC)."""
+        """Standard ID -> (kind, node[, the codec's compiled route: ``decode(msg) -> SI dict | reason``])."""
         hosted = set(self.nodes)
         route: dict[int, tuple] = {}
         for info in self.codec.messages():
@@ -208,35 +202,23 @@ class Engine:
                 route[fid] = (_RX_DEVICE, node)
             elif fn != "Sync" and node not in hosted:
                 route[fid] = (_RX_NODE, node)
+            elif fn == "ParamRequest":
+                route[fid] = (_RX_PARAM, node)
             else:
-                rx = self.receivers.get(node)
-                dec = info.fast.decode_si if info.fast is not None and info.fast_si else None
-                if info.e2e and (info.crc_int is None or rx is None):
-                    dec = None
-                crc = info.crc_int if info.e2e else None
-                route[fid] = (_RX_CODE[fn], node, fn, info.length, crc, info.crc_const, dec, rx)
+                route[fid] = (_RX_CODE[fn], node, rx_route(self.codec, fn, node, self.receivers.get(node)))
         return route
 
     def _tx_spec(self, function: str, node: int) -> tuple:
-        """(kind, function, node, frame ID, compiled encoder, length, crc_int, crc_const, is_fd, brs,
-        e2e, si, counter key) of one transmitted frame; kind ``_ENC_CODEC`` goes through the codec."""
-        si = function != "ParamResponse"  # ParamValue is in the parameter's wire unit
-        e2e = function == "Feedback"
-        key = self._tx_key[function]
+        """(the codec's compiled route or None if the profile has no such frame, function, node, counter
+        key) of one transmitted frame. Only Feedback carries E2E; ParamValue is in the parameter's unit."""
         try:
-            info = self.codec.message(function, node)
+            r = tx_route(
+                self.codec, function, node, self.sender if function == "Feedback" else None,
+                si=function != "ParamResponse", saturate=True,
+            )  # fmt: skip
         except KeyError:
-            return (_ENC_CODEC, function, node, 0, None, 0, None, 0, False, False, e2e, si, key)
-        fast = info.fast
-        kind = _ENC_CODEC
-        if si and fast is not None and info.fast_si and fast.encode_si_int is not None:
-            if not info.e2e:
-                kind = _ENC_PLAIN
-            elif e2e and fast.e2e and info.crc_int is not None:
-                kind = _ENC_E2E
-        enc = fast.encode_si_int if kind != _ENC_CODEC else None
-        return (kind, function, node, info.frame_id, enc, info.length, info.crc_int, info.crc_const,
-                info.is_fd, info.brs and info.is_fd, e2e, si, key)  # fmt: skip
+            r = None
+        return (r, function, node, self._tx_key[function])
 
     WIRE_REFRESH = 32  # exact stuffing recomputed every 32nd frame of an ID (it costs ~20 µs a frame)
 
@@ -382,7 +364,7 @@ class Engine:
                 continue
             if kind == _RX_COMMAND:
                 node = r[1]
-                res = self._decode(msg, r)
+                res = r[2](msg)
                 inp = tin.get(node) or self._touch(node)
                 if res.__class__ is dict:
                     if inp.command is not None:
@@ -401,7 +383,7 @@ class Engine:
             elif kind == _RX_DEVICE:
                 c["rx.other_device"] += 1
             elif kind == _RX_SYNC:
-                res = self._decode(msg, r)
+                res = r[2](msg)
                 if res.__class__ is dict:
                     self._on_sync(res)
                 else:
@@ -420,33 +402,6 @@ class Engine:
                 c["rx.other_node"] += n_other
             if n_cmd:
                 c["rx.command"] += n_cmd
-
-    def _decode(self, msg: Any, r: tuple) -> dict[str, Any] | str:
-        """SI signals of a Command or SYNC, or the reason it is rejected — what ``codec.decode_si`` with the
-        node's receiver says, through the compiled decoder when the frame is an ordinary one."""
-        _, node, fn, length, crc_int, crc_const, dec, rx = r
-        if dec is not None:
-            try:
-                msg.timestamp  # noqa: B018 - the codec reads it first: an object without it is malformed
-                if not (msg.is_remote_frame or msg.is_error_frame):
-                    data = msg.data
-                    cls = data.__class__
-                    if (cls is bytearray or cls is bytes) and len(data) == length and msg.dlc == length:
-                        if crc_int is not None:  # E2E: CRC, then the alive counter (codec order)
-                            if crc_int(int.from_bytes(data, "little"), crc_const) != data[0]:
-                                return "crc"
-                            if rx.check(fn, node, data[1] & 0x0F) is not None:
-                                return "counter"
-                        res = dec(data)
-                        if res.__class__ is dict:
-                            return res
-                        return _REASONS.get(res[0], "malformed")
-            except Exception:  # as the codec: anything that breaks decoding is a malformed frame
-                return "malformed"
-        res = self.codec.decode_si(msg, rx)  # remote/error frame, wrong length, odd data type: the codec
-        if res.__class__ is Decoded:
-            return res.signals
-        return str(getattr(res, "reason", "malformed"))
 
     def _param_request(self, msg: Any, node: int) -> None:
         c = self.counters
@@ -509,18 +464,12 @@ class Engine:
         return frames
 
     def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
-        kind, function, node, aid, enc, length, crc_int, crc_const, is_fd, brs, e2e, si, key = spec
+        r, function, node, key = spec
         try:
-            if kind == _ENC_E2E:  # as Codec.encode_data: counter drawn first, CRC from the payload integer
-                x = enc(signals, True, self.sender.next_counter(function, node))
-                data = (x | crc_int(x, crc_const)).to_bytes(length, "little")
-            elif kind == _ENC_PLAIN:
-                data = enc(signals, True).to_bytes(length, "little")
-            else:
-                info, data = self.codec.encode_data(
-                    function, node, signals, self.sender if e2e else None, saturate=True, si=si
-                )
-                aid, is_fd, brs = info.frame_id, info.is_fd, info.brs and info.is_fd
+            if r is None:
+                self.codec.message(function, node)  # raises the KeyError that names the missing frame
+            data = r.encode(signals)
+            aid, is_fd, brs = r.frame_id, r.is_fd, r.brs
         except (EncodeError, KeyError, ValueError, TypeError, OverflowError) as e:
             self.counters["tx.encode_error." + function] += 1
             self.last_encode_error = f"{function} node {node}: {e}"
