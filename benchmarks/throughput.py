@@ -304,9 +304,33 @@ def realtime_cpu(n: int, seconds: float, spin: bool = True, root: Path = ROOT) -
     }
 
 
+def plant_batch(n: int, seconds: float) -> dict:
+    """The batched plant alone (``Plant.step`` of n actuators, spool setpoints moving), what the Engine's
+    tick at n nodes is compared with (issue 11: the glue around the plant should cost little)."""
+    import numpy as np
+
+    from firmware_model.params import IEHAParams
+    from firmware_model.plant import Plant
+    from firmware_model.types import DriveMode
+
+    plant = Plant(IEHAParams(), n)
+    mode = np.full(n, int(DriveMode.SPOOL_POSITION), dtype=np.int64)
+    fx = np.zeros(n)
+    sps = [np.full(n, 5e-5 * math.sin(j / 50)) for j in range(256)]
+    plant.step(mode, sps[0], fx)
+    ticks = 0
+    t0 = CLOCK()
+    while CLOCK() - t0 < seconds:
+        for j in range(100):
+            plant.step(mode, sps[(ticks + j) & 255], fx)
+        ticks += 100
+    return {"actuators": n, "us_per_tick": 1e6 * (CLOCK() - t0) / ticks}
+
+
 def inproc(seconds: float) -> dict:
     """The in-process figures (no other process involved)."""
     return {
+        "plant16": plant_batch(16, seconds / 2),
         "bus_free": [bus_free(n, seconds / 2) for n in (1, 4, 16)],
         "bus_free_commanded": [bus_free_commanded(n, seconds / 2) for n in (1, 16)],
         "fast_bus_free_1_node": fast_bus_free(seconds / 2),
@@ -344,6 +368,7 @@ _ROWS = [
     ("fast mode bus-free + controller, 1 node", ("fast_bus_free_1_node", "x_realtime"), "x real time", True),
     ("fast mode virtual bus + controller, 1 node", ("fast_virtual_1_node", "x_realtime"), "x real time",
      True),
+    ("batched plant alone, 16 actuators", ("plant16", "us_per_tick"), "µs/tick", False),
     ("realtime 16 nodes: compute p50", ("realtime16", "compute_us_p50"), "µs/tick", False),
     ("realtime 16 nodes: loop CPU", ("realtime16", "loop_cpu_pct_of_core"), "% of a core", False),
     ("realtime 16 nodes: overruns", ("realtime16", "overruns"), "slots", False),
@@ -381,6 +406,10 @@ def baseline(rev: str, seconds: float, rounds: int, as_json: bool) -> int:
     print(f"{'figure':<46} {'unit':<12} {'before':>9} {'after':>9} {'gain':>7}")
     for t in table:
         print(f"{t['figure']:<46} {t['unit']:<12} {t['before']:9.1f} {t['after']:9.1f} {t['gain']:6.2f}x")
+    by = {t["figure"]: t for t in table}
+    eng, plant = by["bus-free Engine, 16 nodes, 16 Commands/tick"], by["batched plant alone, 16 actuators"]
+    print(f"Engine tick at 16 nodes / batched plant alone: before {eng['before'] / plant['before']:.2f}, "
+          f"after {eng['after'] / plant['after']:.2f}")  # fmt: skip
     return 0
 
 
