@@ -119,7 +119,10 @@ def case(flood_rate: float | None, seconds: float) -> dict:
         "commands_received": b["rx"].get("command", 0),
         "rms_error_m": t.get("rms_error_m"),
         "missed_feedback": t.get("missed_feedback"),
-        "state_end": per.get("final_state") or ("FAULT" if t.get("fault") else None),
+        # track disables the node when it ends: DISABLED there means it stayed ENABLED (no fault) until then
+        "state_end": f"FAULT {t['fault'].get('name', '')}".strip()
+        if t.get("fault")
+        else (per.get("final_state") or t.get("error")),
         "track_filtered": t.get("filtered_frames"),
         "track_skipped": (t.get("loop") or {}).get("skipped_ticks"),
         "track_error": t.get("error"),
