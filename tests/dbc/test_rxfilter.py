@@ -10,6 +10,8 @@ import time
 import can
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dbc.ids import device_rx_ids, device_tx_ids
 from dbc.rxfilter import RxPath, peek_udp_id, socket_drops
@@ -117,3 +119,31 @@ def test_virtual_echo_only_with_receive_own_messages():
         assert not rxp.is_echo(got)  # one echo per send
     finally:
         a.shutdown()
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    aid=st.integers(0, 0x1FFFFFFF),
+    data=st.binary(max_size=8),
+    cut=st.integers(0, 120),
+    flip=st.integers(0, 119),
+    xor=st.integers(0, 255),
+)
+def test_peek_never_raises_and_agrees_with_msgpack(aid, data, cut, flip, xor):
+    """Any datagram (a valid one cut short or with a byte changed): the peek gives up or reads what msgpack
+    reads, never something else, and never raises."""
+    import msgpack
+
+    raw = bytearray(pack_message(can.Message(arbitration_id=aid, is_extended_id=aid > 0x7FF, data=data)))
+    if flip < len(raw):
+        raw[flip] ^= xor
+    raw = bytes(raw[: max(cut, 0)] if cut < len(raw) else raw)
+    got = peek_udp_id(raw)
+    if got is None:
+        return
+    try:
+        d = msgpack.unpackb(raw, raw=False)
+    except Exception:
+        return  # the full decode rejects it; the peek's ID only decides whether to decode at all
+    if isinstance(d, dict) and "arbitration_id" in d and "is_extended_id" in d:
+        assert got == (d["arbitration_id"], d["is_extended_id"])
