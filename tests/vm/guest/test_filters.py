@@ -33,10 +33,19 @@ def test_kernel_filter_keeps_a_cangen_flood_out_of_the_emulator(guest) -> None:
     track.wait()
     assert track.popen.returncode == 0, track.stderr[-3000:]
     res = track.json()
-    assert res["ok"] and res["rx_filter"] == "kernel"
-    assert res["foreign_frames"] == 0  # the controller's kernel filter kept the flood out too
     assert emu.stop() == 0, emu.stderr[-3000:]
     cd.stop(signal.SIGINT)
+    on_wire: dict[int, int] = {}
+    for line in (guest.dir / "candump-filter.log").read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and "#" in parts[2]:
+            aid = int(parts[2].split("#")[0], 16)
+            on_wire[aid] = on_wire.get(aid, 0) + 1
+    assert len(set(on_wire) - CONSUMED) > 100  # the bus did carry the flood
+    assert res["ok"] and res["rx_filter"] == "kernel"
+    # the controller's kernel filter passes only node 1's device frames; of those track ignores only
+    # ParamResponse_N01 (0x581): random frames there are all the foreign frames it may have seen
+    assert res["foreign_frames"] <= on_wire.get(0x581, 0)
     m = json.loads((guest.dir / "emu-filter.json").read_text())
     b = m["buses"][0]
     rx = b["rx"]
@@ -44,10 +53,4 @@ def test_kernel_filter_keeps_a_cangen_flood_out_of_the_emulator(guest) -> None:
     # what reached the emulator: SYNC and Commands (and a random frame that hit one of its IDs)
     ignored = {k: v for k, v in rx.items() if k in ("foreign", "other_node", "other_device")}
     assert sum(ignored.values()) == 0, rx
-    flood_ids = set()
-    for line in (guest.dir / "candump-filter.log").read_text().splitlines():
-        parts = line.split()
-        if len(parts) >= 3 and "#" in parts[2]:
-            flood_ids.add(int(parts[2].split("#")[0], 16))
-    assert len(flood_ids - CONSUMED) > 100  # the bus did carry the flood
     assert rx.get("sync", 0) > 0 and rx.get("command", 0) > 0
