@@ -19,8 +19,12 @@ def codec(request):
 def _frames(codec, rng):
     tx = E2ESender()
     for _ in range(300):
-        sig = {"Mode": rng.choice([0, 1, 2]), "FaultReset": rng.randrange(2),
-               "SpoolPositionSetpoint": rng.uniform(-3e-4, 3e-4), "CoilCurrentSetpoint": rng.uniform(-9, 9)}
+        sig = {
+            "Mode": rng.choice([0, 1, 2]),
+            "FaultReset": rng.randrange(2),
+            "SpoolPositionSetpoint": rng.uniform(-3e-4, 3e-4),
+            "CoilCurrentSetpoint": rng.uniform(-9, 9),
+        }
         m = codec.encode_si("Command", 3, sig, tx)
         r = rng.random()
         if r < 0.1:
@@ -28,8 +32,9 @@ def _frames(codec, rng):
         elif r < 0.15:
             m = can.Message(arbitration_id=m.arbitration_id, data=m.data[:5], is_extended_id=False)
         elif r < 0.2:
-            m = can.Message(arbitration_id=m.arbitration_id, is_remote_frame=True, dlc=len(m.data),
-                            is_extended_id=False)
+            m = can.Message(
+                arbitration_id=m.arbitration_id, is_remote_frame=True, dlc=len(m.data), is_extended_id=False
+            )
         elif r < 0.25:
             m.data = bytes(rng.randrange(256) for _ in range(len(m.data)))
         elif r < 0.28:
