@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -87,12 +88,19 @@ def _slice(value: Any, all_nodes: list[int], buses: list[Any]) -> Any:
     return value
 
 
-def _worker_main(
-    index: int, cfg: RunConfig, conn: Connection, stop: Any, quiet: bool, csv: str | None
-) -> None:
-    """One worker: build, open, report ready, wait for the start time, run, send the summary."""
+def _worker_main(index: int, cfg: RunConfig, conn: Connection, quiet: bool, csv: str | None) -> None:
+    """One worker: build, open, report ready, wait for the start time, run, send the summary.
+
+    Stop comes over the pipe (``("stop",)``, or its end-of-file if the parent died), read by a thread that
+    sets the loop's local ``threading.Event``: no shared lock or semaphore that a killed sibling could
+    leave held (a ``multiprocessing.Event`` deadlocks its ``set()`` when a waiter was SIGKILLed)."""
+    stop = threading.Event()
+
+    def _on_signal(*_: object) -> None:
+        stop.set()
+
     for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+        signal.signal(s, _on_signal)
     from .buses import BusError
     from .runner import BusLost
 
@@ -112,11 +120,25 @@ def _worker_main(
     conn.send(("ready", os.getpid()))
     start_ns = None
     while not stop.is_set():
-        if conn.poll(0.05):
+        try:
+            if not conn.poll(0.05):
+                continue
             msg = conn.recv()
-            if msg[0] == "start":
-                start_ns = msg[1]
+        except (EOFError, OSError):
             break
+        if msg[0] == "start":
+            start_ns = msg[1]
+        break
+
+    def _watch() -> None:
+        try:
+            while conn.recv()[0] != "stop":
+                pass
+        except (EOFError, OSError):
+            pass
+        stop.set()
+
+    threading.Thread(target=_watch, name="ieha-stop-watch", daemon=True).start()
     code, err = 0, None
     try:
         if start_ns is not None and not stop.is_set():
@@ -176,17 +198,15 @@ def run_workers(
             raise ValueError(f"node {min(seen & nodes)} is on two buses")
         seen |= nodes
     ctx = mp.get_context("spawn")
-    stop = ctx.Event()
     subs = [_sub_config(cfg, g) for g in groups(len(buses), n_workers)]
     procs, conns = [], []
     for i, sub in enumerate(subs):
         parent_end, child_end = ctx.Pipe()
-        p = ctx.Process(
-            target=_worker_main, args=(i, sub, child_end, stop, quiet, csv), name=f"ieha-emu-w{i}"
-        )
+        p = ctx.Process(target=_worker_main, args=(i, sub, child_end, quiet, csv), name=f"ieha-emu-w{i}")
         procs.append(p)
         conns.append(parent_end)
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = _Stop(conns)
+    old = {s: signal.signal(s, stop.request) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         for p in procs:
             p.start()
@@ -217,10 +237,41 @@ def run_workers(
     return code, merged
 
 
-def _wait_ready(procs: list, conns: list[Connection], subs: list[RunConfig], stop: Any) -> None:
+class _Stop:
+    """The parent's stop: set once, it tells every worker over its pipe (signal-handler safe enough:
+    a short write to each pipe)."""
+
+    def __init__(self, conns: list[Connection]) -> None:
+        self._conns = conns
+        self._set = False
+        self.requested = False  # by a signal handler; the parent's loops pass it on (no I/O in a handler)
+
+    def request(self, *_: object) -> None:
+        self.requested = True
+
+    def poll(self) -> None:
+        if self.requested:
+            self.set()
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def set(self) -> None:
+        if self._set:
+            return
+        self._set = True
+        for c in self._conns:
+            with contextlib.suppress(OSError, ValueError):
+                c.send(("stop",))
+
+
+def _wait_ready(procs: list, conns: list[Connection], subs: list[RunConfig], stop: _Stop) -> None:
     ready: set[int] = set()
     end = time.monotonic() + READY_TIMEOUT_S
     while len(ready) < len(procs):
+        if stop.requested:
+            stop.set()
+            raise WorkerError("interrupted before the first tick", 130)
         if time.monotonic() > end:
             raise WorkerError(f"workers not ready within {READY_TIMEOUT_S:g} s", 1)
         for obj in wait([*conns, *(p.sentinel for p in procs)], timeout=0.1):
@@ -247,12 +298,13 @@ def _wait_ready(procs: list, conns: list[Connection], subs: list[RunConfig], sto
 
 
 def _collect(
-    procs: list, conns: list[Connection], subs: list[RunConfig], stop: Any, log: Any
+    procs: list, conns: list[Connection], subs: list[RunConfig], stop: _Stop, log: Any
 ) -> tuple[dict[int, tuple[int, dict, str | None]], dict[int, int | None]]:
     """Wait for every worker's summary; a worker that exits without one died (the others are stopped)."""
     results: dict[int, tuple[int, dict, str | None]] = {}
     died: dict[int, int | None] = {}
     while len(results) + len(died) < len(procs):
+        stop.poll()
         live = [i for i in range(len(procs)) if i not in results and i not in died]
         objs = wait([conns[i] for i in live] + [procs[i].sentinel for i in live], timeout=0.2)
         for i in live:
@@ -264,8 +316,8 @@ def _collect(
                     msg = None
                 if msg is not None and msg[0] == "done":
                     results[i] = (msg[1], msg[2], msg[3])
-                    if msg[1] != 0:
-                        stop.set()  # a lost bus ends this worker's run: the others stop too
+                    if msg[1] != 0 or subs[i].duration_s is None:
+                        stop.set()  # ended by a lost bus or a signal, not its duration: the others stop too
                     continue
             if p.sentinel in objs and i not in results and not c.poll():
                 p.join(1.0)
