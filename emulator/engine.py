@@ -13,8 +13,10 @@ state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` i
   out_of_range, nan, malformed) is counted and passed to the firmware, whose E2E monitor counts them.
 * ``ParamRequest`` for a hosted node: passed to the firmware; answered by ``ParamResponse`` this tick.
 * ``SYNC``: counted (the lockstep runner ticks on it; its arrival closes the tick's command window).
-* Anything else is counted and ignored: our own frames echoed back (udp_multicast loops them), other
-  nodes' frames, unknown IDs, malformed frames.
+* Anything else is counted and ignored: other nodes' frames, unknown IDs, malformed frames, and frames on
+  a hosted node's own transmit IDs (``rx.foreign_on_own_id``, per node in :meth:`Engine.summary`): the
+  runner removes our own echoes by what it sent before they get here, so such a frame came from someone
+  else — a second device with the same node ID or a spoofer.
 
 Transmit side: the frames due this tick on the DBC's cycle times — Feedback every ``FeedbackRateDivider``
 ticks (a device parameter, writable over the bus), Diagnostics every ``GenMsgCycleTime`` (10 ms) and
@@ -39,13 +41,17 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError, Reason
+from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError
+from dbc.ids import is_function
+from dbc.routes import rx_route, tx_route
 from firmware_model.device import DeviceBatch, NodeInput
 from firmware_model.device_params import ParamRequest
 from firmware_model.params import IEHAParams
 
 from . import bustiming
-from .faults import DEVICE_FAULTS, Fault
+from .fault_effects import TxFrame
+from .fault_effects import effect as fault_effect
+from .faults import Fault
 from .metrics import Counters
 
 RX_FUNCTIONS = ("Command", "ParamRequest", "Sync")
@@ -53,11 +59,8 @@ TX_FUNCTIONS = ("Emergency", "Feedback", "Diagnostics", "ParamResponse", "Heartb
 _CODECS: dict[bool, Codec] = {}
 
 # What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
-_RX_ECHO, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
+_RX_OWN, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
 _RX_CODE = {"Command": _RX_COMMAND, "ParamRequest": _RX_PARAM, "Sync": _RX_SYNC}
-_REASONS = {str(r): str(r) for r in Reason}
-# Encoder kinds: compiled SI encoder without / with E2E (payload-integer CRC); anything else via the codec.
-_ENC_PLAIN, _ENC_E2E, _ENC_CODEC = range(3)
 _EMPTY: tuple = ()
 _TX_ORDER = ("Emergency", "ParamResponse", "Feedback", "Diagnostics", "Heartbeat")  # per node, as _encode
 
@@ -91,10 +94,9 @@ class Engine:
 
     The per-frame work is precomputed at construction (why: at 1 kHz × 16 nodes every µs of bookkeeping
     per frame is 1.6 % of a core): each received standard ID maps to what it is for this Engine and, for
-    Command and SYNC, to its compiled SI decoder with CRC and E2E receiver; each transmitted (function,
-    node) to its compiled SI encoder. Frames the compiled path cannot take (remote/error frames, a wrong
-    length, an unusual data type, a profile whose frame needs the codec's general path) go through
-    ``dbc.codec`` itself, so every verdict and every byte is the codec's.
+    Command and SYNC, to the codec's compiled route with that node's E2E receiver; each transmitted
+    (function, node) to its compiled route with the E2E sender (:mod:`dbc.routes`: frames the compiled path
+    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's).
     """
 
     def __init__(
@@ -132,6 +134,7 @@ class Engine:
         self.faults: list[Fault] = list(faults or [])
         self.rng = np.random.default_rng([self.seed, 0xFA17])
         self.counters = Counters()
+        self.foreign_on_own_id: Counters = Counters()  # per hosted node: frames on its TX IDs not ours
         self.tick_count = 0  # ticks run so far; the device tick of the last one is tick_count - 1
         self.sync_count = 0
         self.last_sync_counter: int | None = None
@@ -188,49 +191,34 @@ class Engine:
         return int(sig.maximum) + 1
 
     def _rx_routes(self) -> dict[int, tuple]:
-        """Standard ID -> (kind, node, function, length, crc_int, crc_const, compiled SI decoder, receiver).
-
-        The decoder is None where the codec's general path must decode (no compiled SI decoder, or an
-        E2E frame without the payload-integer CRC)."""
+        """Standard ID -> (kind, node[, the codec's compiled route: ``decode(msg) -> SI dict | reason``])."""
         hosted = set(self.nodes)
         route: dict[int, tuple] = {}
         for info in self.codec.messages():
             fid, fn, node = info.frame_id, info.function, info.node
             if fid in self._own_ids:
-                route[fid] = (_RX_ECHO, node)
+                route[fid] = (_RX_OWN, node)
             elif fn not in RX_FUNCTIONS:
                 route[fid] = (_RX_DEVICE, node)
             elif fn != "Sync" and node not in hosted:
                 route[fid] = (_RX_NODE, node)
+            elif fn == "ParamRequest":
+                route[fid] = (_RX_PARAM, node)
             else:
-                rx = self.receivers.get(node)
-                dec = info.fast.decode_si if info.fast is not None and info.fast_si else None
-                if info.e2e and (info.crc_int is None or rx is None):
-                    dec = None
-                crc = info.crc_int if info.e2e else None
-                route[fid] = (_RX_CODE[fn], node, fn, info.length, crc, info.crc_const, dec, rx)
+                route[fid] = (_RX_CODE[fn], node, rx_route(self.codec, fn, node, self.receivers.get(node)))
         return route
 
     def _tx_spec(self, function: str, node: int) -> tuple:
-        """(kind, function, node, frame ID, compiled encoder, length, crc_int, crc_const, is_fd, brs,
-        e2e, si, counter key) of one transmitted frame; kind ``_ENC_CODEC`` goes through the codec."""
-        si = function != "ParamResponse"  # ParamValue is in the parameter's wire unit
-        e2e = function == "Feedback"
-        key = self._tx_key[function]
+        """(the codec's compiled route or None if the profile has no such frame, function, node, counter
+        key) of one transmitted frame. Only Feedback carries E2E; ParamValue is in the parameter's unit."""
         try:
-            info = self.codec.message(function, node)
+            r = tx_route(
+                self.codec, function, node, self.sender if function == "Feedback" else None,
+                si=function != "ParamResponse", saturate=True,
+            )  # fmt: skip
         except KeyError:
-            return (_ENC_CODEC, function, node, 0, None, 0, None, 0, False, False, e2e, si, key)
-        fast = info.fast
-        kind = _ENC_CODEC
-        if si and fast is not None and info.fast_si and fast.encode_si_int is not None:
-            if not info.e2e:
-                kind = _ENC_PLAIN
-            elif e2e and fast.e2e and info.crc_int is not None:
-                kind = _ENC_E2E
-        enc = fast.encode_si_int if kind != _ENC_CODEC else None
-        return (kind, function, node, info.frame_id, enc, info.length, info.crc_int, info.crc_const,
-                info.is_fd, info.brs and info.is_fd, e2e, si, key)  # fmt: skip
+            r = None
+        return (r, function, node, self._tx_key[function])
 
     WIRE_REFRESH = 32  # exact stuffing recomputed every 32nd frame of an ID (it costs ~20 µs a frame)
 
@@ -344,7 +332,7 @@ class Engine:
         c = self.counters
         tin, route, cache = self._tin, self._route, self._wire_cache
         refresh = self.WIRE_REFRESH
-        n_frames = n_echo = n_foreign = n_other = n_cmd = 0
+        n_frames = n_own = n_foreign = n_other = n_cmd = 0
         wire = 0
         for msg in frames_in:
             try:
@@ -355,9 +343,9 @@ class Engine:
                 continue
             n_frames += 1
             r = None if ext else route.get(aid)
-            if r is not None and r[0] == _RX_ECHO:
-                n_echo += 1  # udp_multicast loops our frames back; already counted as sent
-                continue
+            if r is not None and r[0] == _RX_OWN:
+                n_own += 1  # not our echo (the runner drops those): a duplicate node or a spoofer
+                self.foreign_on_own_id[r[1]] += 1
             try:  # wire_ns, inlined; a frame python-can cannot even describe has none
                 key = (msg.arbitration_id, msg.is_fd, len(msg.data))
                 entry = cache.get(key)
@@ -372,9 +360,11 @@ class Engine:
                 n_foreign += 1
                 continue
             kind = r[0]
+            if kind == _RX_OWN:
+                continue
             if kind == _RX_COMMAND:
                 node = r[1]
-                res = self._decode(msg, r)
+                res = r[2](msg)
                 inp = tin.get(node) or self._touch(node)
                 if res.__class__ is dict:
                     if inp.command is not None:
@@ -393,7 +383,7 @@ class Engine:
             elif kind == _RX_DEVICE:
                 c["rx.other_device"] += 1
             elif kind == _RX_SYNC:
-                res = self._decode(msg, r)
+                res = r[2](msg)
                 if res.__class__ is dict:
                     self._on_sync(res)
                 else:
@@ -404,41 +394,14 @@ class Engine:
         if n_frames:
             c["rx.frames"] += n_frames
             self.rx_wire_ns += wire
-            if n_echo:
-                c["rx.own_echo"] += n_echo
+            if n_own:
+                c["rx.foreign_on_own_id"] += n_own
             if n_foreign:
                 c["rx.foreign"] += n_foreign
             if n_other:
                 c["rx.other_node"] += n_other
             if n_cmd:
                 c["rx.command"] += n_cmd
-
-    def _decode(self, msg: Any, r: tuple) -> dict[str, Any] | str:
-        """SI signals of a Command or SYNC, or the reason it is rejected — what ``codec.decode_si`` with the
-        node's receiver says, through the compiled decoder when the frame is an ordinary one."""
-        _, node, fn, length, crc_int, crc_const, dec, rx = r
-        if dec is not None:
-            try:
-                msg.timestamp  # noqa: B018 - the codec reads it first: an object without it is malformed
-                if not (msg.is_remote_frame or msg.is_error_frame):
-                    data = msg.data
-                    cls = data.__class__
-                    if (cls is bytearray or cls is bytes) and len(data) == length and msg.dlc == length:
-                        if crc_int is not None:  # E2E: CRC, then the alive counter (codec order)
-                            if crc_int(int.from_bytes(data, "little"), crc_const) != data[0]:
-                                return "crc"
-                            if rx.check(fn, node, data[1] & 0x0F) is not None:
-                                return "counter"
-                        res = dec(data)
-                        if res.__class__ is dict:
-                            return res
-                        return _REASONS.get(res[0], "malformed")
-            except Exception:  # as the codec: anything that breaks decoding is a malformed frame
-                return "malformed"
-        res = self.codec.decode_si(msg, rx)  # remote/error frame, wrong length, odd data type: the codec
-        if res.__class__ is Decoded:
-            return res.signals
-        return str(getattr(res, "reason", "malformed"))
 
     def _param_request(self, msg: Any, node: int) -> None:
         c = self.counters
@@ -501,18 +464,12 @@ class Engine:
         return frames
 
     def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
-        kind, function, node, aid, enc, length, crc_int, crc_const, is_fd, brs, e2e, si, key = spec
+        r, function, node, key = spec
         try:
-            if kind == _ENC_E2E:  # as Codec.encode_data: counter drawn first, CRC from the payload integer
-                x = enc(signals, True, self.sender.next_counter(function, node))
-                data = (x | crc_int(x, crc_const)).to_bytes(length, "little")
-            elif kind == _ENC_PLAIN:
-                data = enc(signals, True).to_bytes(length, "little")
-            else:
-                info, data = self.codec.encode_data(
-                    function, node, signals, self.sender if e2e else None, saturate=True, si=si
-                )
-                aid, is_fd, brs = info.frame_id, info.is_fd, info.brs and info.is_fd
+            if r is None:
+                self.codec.message(function, node)  # raises the KeyError that names the missing frame
+            data = r.encode(signals)
+            aid, is_fd, brs = r.frame_id, r.is_fd, r.brs
         except (EncodeError, KeyError, ValueError, TypeError, OverflowError) as e:
             self.counters["tx.encode_error." + function] += 1
             self.last_encode_error = f"{function} node {node}: {e}"
@@ -525,16 +482,13 @@ class Engine:
 
     # ------------------------------------------------------------------ faults
     def _fault_split(self) -> None:
-        """Device-side and transmit-side fault lists (in scenario order), so that a tick with no fault in a
-        family does not look at the others."""
-        self._dev_faults = [f for f in self.faults if f.type in DEVICE_FAULTS]
-        self._txf = [f for f in self.faults if f.type not in DEVICE_FAULTS]
+        """The effects of the fault windows (:mod:`emulator.fault_effects`), device-side and transmit-side
+        (in scenario order), so that a tick with no fault in a family does not look at the others."""
+        effects = [fault_effect(f) for f in self.faults]
+        self._dev_faults = [e for e in effects if e.device]
+        self._txf = [e for e in effects if not e.device]
         self._corrupt_counter = any(f.type == "corrupt_counter" for f in self.faults)
         self._n_faults = len(self.faults)
-
-    def _active(self, k: int, types: Iterable[str]) -> list[Fault]:
-        ts = set(types)
-        return [f for f in self.faults if f.type in ts and f.active(k)]
 
     def _apply_device_faults(self, k: int, tin: dict[int, Any]) -> None:
         """Write this tick's plant/sensor fault modifiers and external forces (reset when inactive)."""
@@ -554,91 +508,47 @@ class Engine:
             sensors.bias[ch][:] = 0.0
             sensors.noise[ch][:] = 0.0
             sensors.stuck[ch][:] = False
+        c = self.counters
         for f in active:
-            p = f.params
+            key = f"faults.{f.type}.active_ticks"
             for n in self.nodes:
-                if not f.applies(n):
-                    continue
-                i = dev.index(n)
-                t = f.type
-                if t == "external_force":
-                    tin[n].f_ext = (tin[n].f_ext or 0.0) + f.force(k, self.rate)
-                elif t == "leakage":
-                    plant.leak_factor[i] *= p["factor"]
-                elif t == "supply_loss":
-                    plant.supply_factor[i] = min(plant.supply_factor[i], p["factor"])
-                elif t == "stuck_spool":
-                    plant.spool_stuck[i] = True
-                elif t == "sensor_bias":
-                    sensors.bias[p["sensor"]][i] += p["value"]
-                elif t == "sensor_noise":
-                    sensors.noise[p["sensor"]][i] = max(sensors.noise[p["sensor"]][i], p["std"])
-                elif t == "sensor_stuck":
-                    sensors.stuck[p["sensor"]][i] = True
-                self.counters[f"faults.{t}.active_ticks"] += 1
+                if f.applies(n):
+                    f.apply_device(self, k, n, dev.index(n), tin)
+                    c[key] += 1
 
     def _tx_faults(self, k: int, frames: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
         active = [f for f in self._txf if f.active(k)]
         if not active:
             if self._corrupt_counter:
                 for _, msg in frames:
-                    if 0x180 < msg.arbitration_id <= 0x190 and msg.data:
+                    if is_function(msg.arbitration_id, "Feedback") and msg.data:
                         self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
             return frames
-        c = self.counters
-        rng = self.rng
+        first = [f for f in active if not f.late]
+        late = [f for f in active if f.late]
         out: list[tuple[int, can.Message]] = []
         for off, msg in frames:
             function, node = self._node_of[msg.arbitration_id]
-            keep = True
-            copies = 0
-            corrupted_counter = False
-            for f in active:
-                if not f.applies(node):
-                    continue
-                p = f.params
-                t = f.type
-                if t == "heartbeat_stop" and function == "Heartbeat":
-                    keep = False
-                    c["faults.heartbeat_stop.suppressed"] += 1
-                elif function != "Feedback":
-                    continue
-                elif t == "drop_feedback" and rng.random() < p["probability"]:
-                    keep = False
-                    c["faults.drop_feedback.dropped"] += 1
-                elif t == "duplicate_feedback" and rng.random() < p["probability"]:
-                    copies += p["copies"]
-                    c["faults.duplicate_feedback.duplicated"] += p["copies"]
-                elif t == "delay_feedback" and rng.random() < p["probability"]:
-                    if p["delay_ticks"] is not None:
-                        off += p["delay_ticks"] * self.period_ns
-                    else:
-                        off += round(p["delay_us"] * 1000)
-                    c["faults.delay_feedback.delayed"] += 1
-                elif t in ("corrupt_crc", "corrupt_counter") and rng.random() < p["probability"]:
-                    msg = self._corrupt(msg, t)
-                    corrupted_counter |= t == "corrupt_counter"
-                    c[f"faults.{t}.corrupted"] += 1
-            for f in active:
-                if (
-                    f.type == "tx_jitter"
-                    and f.applies(node)
-                    and (f.params["functions"] is None or function in f.params["functions"])
-                ):
-                    off += self._jitter_ns(f.params)
-                    c["faults.tx_jitter.jittered"] += 1
-            if not keep:
+            fr = TxFrame(function, node, off, msg)
+            for f in first:
+                if f.applies(node):
+                    f.apply_frame(self, k, fr)
+            for f in late:
+                if f.applies(node):
+                    f.apply_frame(self, k, fr)
+            if not fr.keep:
                 continue
+            msg = fr.msg
             if function == "Feedback" and msg.data:
                 self._wire_counter.setdefault(msg.arbitration_id, msg.data[1] & 0x0F)
-                if not corrupted_counter:
+                if not fr.corrupted_counter:
                     self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
-            self._place(out, k, off, msg)
-            for _ in range(copies):
+            self._place(out, k, fr.off, msg)
+            for _ in range(fr.copies):
                 self._place(
                     out,
                     k,
-                    off,
+                    fr.off,
                     can.Message(
                         arbitration_id=msg.arbitration_id,
                         data=bytes(msg.data),
@@ -656,32 +566,6 @@ class Engine:
         else:
             out.append((off, msg))
 
-    def _jitter_ns(self, p: dict[str, Any]) -> int:
-        d = p["distribution"]
-        if d == "uniform":
-            us = self.rng.uniform(p["low_us"], p["high_us"])
-        elif d == "normal":
-            us = self.rng.normal(p["mean_us"], p["std_us"])
-        else:
-            us = self.rng.exponential(p["mean_us"]) if p["mean_us"] > 0 else 0.0
-        return max(0, round(us * 1000))
-
-    def _corrupt(self, msg: can.Message, kind: str) -> can.Message:
-        data = bytearray(msg.data)
-        if kind == "corrupt_crc":
-            data[0] ^= int(self.rng.integers(1, 256))
-        else:  # frozen counter: repeat the last one that went on the wire, with a CRC right for it
-            last = self._wire_counter.get(msg.arbitration_id, (data[1] - 1) & 0x0F)
-            data[1] = (data[1] & 0xF0) | last
-            data[0] = self.codec.crc.frame_crc(msg.arbitration_id, bytes(data))
-        return can.Message(
-            arbitration_id=msg.arbitration_id,
-            data=bytes(data),
-            is_extended_id=False,
-            is_fd=msg.is_fd,
-            bitrate_switch=msg.bitrate_switch,
-        )
-
     # ------------------------------------------------------------------ results
     def summary(self) -> dict[str, Any]:
         c = self.counters
@@ -693,6 +577,7 @@ class Engine:
             "tx": c.sub("tx"),
             "e2e_rejections": {k: v for k, v in c.sub("rx.rejected").items()},
             "faults": self._fault_summary(),
+            "foreign_on_own_id": dict(sorted(self.foreign_on_own_id.items())),
             "tx_wire_s": self.tx_wire_ns / 1e9,
             "rx_wire_s": self.rx_wire_ns / 1e9,
         }

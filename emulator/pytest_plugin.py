@@ -62,7 +62,6 @@ TRACE_POLICIES = ("failed", "always", "never")
 #: Device states and fault codes (the DBC value tables; firmware_model.types holds the same numbers).
 BOOT, DISABLED, ENABLED, FAULT = 0, 1, 2, 3
 MODE_DISABLED, MODE_SPOOL, MODE_CURRENT = 0, 1, 2
-SYNC_ID = 0x080
 MAX_KEPT_FRAMES = 500_000  # in memory for the plot (~2 min of one joint at 1 kHz); the file has them all
 UDP_PORT_RANGE = (20000, 32768)  # below Linux's ephemeral range (32768-60999): no race with outgoing sockets
 
@@ -458,11 +457,12 @@ def trace_series(frames: Sequence[can.Message], fd: bool = False, rate: float = 
     Feedback seen before it (the tick it takes effect). Without Feedback, the frame timestamps are used.
     """
     from dbc.codec import Decoded
+    from dbc.ids import is_function
 
     codec = shared_codec(fd)
     mod = _tick_modulus(codec)
     t0 = frames[0].timestamp if frames else 0.0
-    have_fb = any(0x181 <= m.arbitration_id <= 0x190 for m in frames)
+    have_fb = any(is_function(m.arbitration_id, "Feedback") for m in frames)
     nodes: dict[int, dict[str, list[float]]] = {}
     last_raw: dict[int, int] = {}
     unwrapped: dict[int, int] = {}
@@ -724,6 +724,8 @@ class IEHAClient:
     def _wait_echo(self, sync: can.Message) -> None:
         """udp_multicast loops our own frames back: once our SYNC is in our socket, the kernel has put it
         (and the commands sent before it) into the emulator's socket too, so its next tick takes them."""
+        from dbc.ids import SYNC_ID
+
         end = time.monotonic() + self.timeout
         data = bytes(sync.data)
         while True:
