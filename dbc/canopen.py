@@ -19,10 +19,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from .generate import load_template
+from .ids import NMT_ID as NMT_ID  # re-exported: the CiA 301 names beside the rest
+from .ids import SYNC_ID as SYNC_ID
 
 # ---------------------------------------------------------------------------------------------- constants
-NMT_ID = 0x000
-SYNC_ID = 0x080
 SDO_TX_BASE = 0x580  # server -> client
 SDO_RX_BASE = 0x600  # client -> server
 HEARTBEAT_BASE = 0x700

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 SYNC_ID = 0x080
+NMT_ID = 0x000  # CiA 301 network management (the canopen profile consumes it)
 NODES = range(1, 17)
 MAX_NODE = NODES.stop - 1
 FUNCTION_BASE: dict[str, int] = {

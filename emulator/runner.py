@@ -137,7 +137,8 @@ class Link:
         bus = self.bus
         self.virtual = _is_virtual(bus)
         nodes = self.engine.nodes
-        self.rxp = RxPath(bus, device_rx_ids(nodes) | device_tx_ids(nodes))
+        extra = getattr(self.engine, "extra_rx_ids", frozenset())  # e.g. NMT for the CANopen profile
+        self.rxp = RxPath(bus, device_rx_ids(nodes) | device_tx_ids(nodes) | extra)
         try:
             self.rcvbuf = enlarge_receive_buffer(bus, RCVBUF)
         except OSError:

@@ -105,6 +105,11 @@ class CANopenEngine:
         self._jobs: dict[int, list[ParamJob | None]] = {}
         self._to_engine: list[Any] = []
 
+    @property
+    def extra_rx_ids(self) -> frozenset[int]:
+        """IDs this layer consumes beyond the Engine's (the bus runner's acceptance filter adds them)."""
+        return frozenset({co.NMT_ID})
+
     def __getattr__(self, name: str) -> Any:  # tick_count, codec, state, inject, ... are the Engine's
         return getattr(self.__dict__["engine"], name)
 
