@@ -447,8 +447,18 @@ class Engine:
             reason = str(getattr(res, "reason", "malformed"))
             c["rx.rejected." + reason] += 1
             c["e2e.ParamRequest." + reason] += 1
-            return
-        s = res.signals
+            if getattr(res, "signal", None) != "ParamValue":
+                return
+            # a NaN/±inf value: index and access are intact, so the firmware answers (READ OK, WRITE
+            # OUT_OF_RANGE) as a real drive does, instead of leaving the request unanswered
+            try:
+                s = self.codec.message("ParamRequest", node).cantools.decode(
+                    bytes(msg.data), decode_choices=False
+                )
+            except Exception:
+                return
+        else:
+            s = res.signals
         inp = self._tin.get(node) or self._touch(node)
         req = ParamRequest(
             index=int(s.get("ParamIndex", 0)),

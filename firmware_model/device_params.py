@@ -61,6 +61,7 @@ class ParamStatus(IntEnum):
     READ_ONLY = 2
     OUT_OF_RANGE = 3  # value outside the range, not finite, not integral for an integer parameter
     WRONG_ACCESS = 4  # access code is neither READ nor WRITE
+    WRONG_STATE = 5  # write to a guarded (protection) parameter while the drive is ENABLED
 
 
 class ParamAccess(IntEnum):
@@ -242,6 +243,9 @@ class ParamSpec:
     writable: bool
     lo: float | str  # wire unit; a str names an ActuatorLimits-derived bound
     hi: float | str
+    #: writable only while the drive is not ENABLED (it changes what protects the actuator), as real drives
+    #: refuse a protection change in operation (CANopen SDO abort 0x08000022, "present device state")
+    guarded: bool = False
 
     def to_wire(self, si: float) -> float:
         if self.integer:
@@ -280,21 +284,21 @@ PARAM_TABLE: dict[int, ParamSpec] = {
     s.index: s
     for s in (
         ParamSpec(ParamIndex.WATCHDOG_TIMEOUT, "WatchdogTimeout", "watchdog_timeout", "ms", 1e-3, True, True,
-                  1, 1000),
+                  1, 1000, guarded=True),
         ParamSpec(ParamIndex.POSITION_SOFT_LIMIT_MIN, "PositionSoftLimitMin", "position_soft_limit_min", "mm",
-                  1e-3, False, True, "y_min_mm", "y_max_mm"),
+                  1e-3, False, True, "y_min_mm", "y_max_mm", guarded=True),
         ParamSpec(ParamIndex.POSITION_SOFT_LIMIT_MAX, "PositionSoftLimitMax", "position_soft_limit_max", "mm",
-                  1e-3, False, True, "y_min_mm", "y_max_mm"),
+                  1e-3, False, True, "y_min_mm", "y_max_mm", guarded=True),
         ParamSpec(ParamIndex.PRESSURE_LIMIT, "PressureLimit", "pressure_limit", "bar", 1e5, False, True,
-                  1, "p_max_bar"),
+                  1, "p_max_bar", guarded=True),
         ParamSpec(ParamIndex.FEEDBACK_RATE_DIVIDER, "FeedbackRateDivider", "feedback_rate_divider", "-", 1.0,
-                  True, True, 1, 100),
+                  True, True, 1, 100, guarded=True),
         ParamSpec(ParamIndex.E2E_MAX_COUNTER_DELTA, "E2EMaxCounterDelta", "e2e_max_counter_delta", "-", 1.0,
-                  True, True, 1, 14),
+                  True, True, 1, 14, guarded=True),
         ParamSpec(ParamIndex.E2E_MAX_CONSECUTIVE_ERRORS, "E2EMaxConsecutiveErrors",
-                  "e2e_max_consecutive_errors", "-", 1.0, True, True, 1, 255),
+                  "e2e_max_consecutive_errors", "-", 1.0, True, True, 1, 255, guarded=True),
         ParamSpec(ParamIndex.COIL_CURRENT_LIMIT, "CoilCurrentLimit", "coil_current_limit", "A", 1.0, False,
-                  True, 0.01, "i_max"),
+                  True, 0.01, "i_max", guarded=True),
         ParamSpec(ParamIndex.FIRMWARE_VERSION, "FirmwareVersion", None, "-", 1.0, True, False, 0, 65535),
         ParamSpec(ParamIndex.NODE_ID, "NodeId", None, "-", 1.0, True, False, 1, 16),
     )

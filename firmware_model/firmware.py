@@ -149,6 +149,7 @@ class Firmware:
         del self.faults_raised[FaultCode.NONE]
         self.fault_resets = 0
         self.fault_resets_refused = 0
+        self.param_writes_refused_enabled = 0  # guarded writes answered WRONG_STATE
 
         self._apply_config()
 
@@ -202,7 +203,10 @@ class Firmware:
 
         Unknown index -> UNKNOWN_INDEX (value 0); access neither READ nor WRITE -> WRONG_ACCESS; write to
         FirmwareVersion/NodeId -> READ_ONLY; write not finite, not integral (integer parameters), outside the
-        range, or soft limits that would break min < max -> OUT_OF_RANGE. A refused write changes nothing.
+        range, or soft limits that would break min < max -> OUT_OF_RANGE; an acceptable write to a guarded
+        (protection) parameter while ENABLED -> WRONG_STATE, so a controller (or a noisy bus) cannot lengthen
+        the watchdog or lift a limit while the actuator moves. A refused write changes nothing. Every request
+        gets exactly one answer.
         """
         index = int(req.index) if math.isfinite(req.index) and req.index == int(req.index) else -1
         valid_access = req.access in (ParamAccess.READ, ParamAccess.WRITE)
@@ -217,6 +221,9 @@ class Firmware:
                 status = ParamStatus.READ_ONLY
             elif not spec.check(req.value, self.limits) or not self._consistent(spec.index, req.value):
                 status = ParamStatus.OUT_OF_RANGE
+            elif spec.guarded and self.state is _ENABLED:
+                status = ParamStatus.WRONG_STATE
+                self.param_writes_refused_enabled += 1
             else:
                 setattr(self.params, spec.attr, spec.to_si(req.value))
                 self._apply_config()
@@ -502,6 +509,7 @@ class Firmware:
             "faults_raised": {c.name: n for c, n in self.faults_raised.items()},
             "fault_resets": self.fault_resets,
             "fault_resets_refused": self.fault_resets_refused,
+            "param_writes_refused_enabled": self.param_writes_refused_enabled,
             "consecutive_rejections": self._consecutive_rejections,
             "ticks_since_valid_command": self._ticks_since_valid,
             "i2t": self._i2t,

@@ -626,8 +626,9 @@ def test_param_several_requests_in_one_tick_answered_in_order():
 
 
 def test_written_watchdog_timeout_takes_effect():
-    b = Bench().enabled()
-    b.tick(SPOOL, requests=[ParamRequest(ParamIndex.WATCHDOG_TIMEOUT, ParamAccess.WRITE, 3.0)])
+    b = Bench()
+    b.tick(OFF, requests=[ParamRequest(ParamIndex.WATCHDOG_TIMEOUT, ParamAccess.WRITE, 3.0)])
+    b.enabled()
     b.tick()
     b.tick()
     assert b.fw.state == DeviceState.ENABLED
@@ -636,13 +637,15 @@ def test_written_watchdog_timeout_takes_effect():
 
 
 def test_written_pressure_limit_and_k_take_effect():
-    b = Bench().enabled()
-    b.tick(SPOOL, requests=[ParamRequest(ParamIndex.PRESSURE_LIMIT, ParamAccess.WRITE, 10.0)])
+    b = Bench()
+    b.tick(OFF, requests=[ParamRequest(ParamIndex.PRESSURE_LIMIT, ParamAccess.WRITE, 10.0)])
+    b.enabled()
     for _ in range(3):
         b.tick(SPOOL, p_a=11e5)
     b.faulted(FaultCode.OVER_PRESSURE)
-    b = Bench().enabled()
-    b.tick(SPOOL, requests=[ParamRequest(ParamIndex.E2E_MAX_CONSECUTIVE_ERRORS, ParamAccess.WRITE, 2.0)])
+    b = Bench()
+    b.tick(OFF, requests=[ParamRequest(ParamIndex.E2E_MAX_CONSECUTIVE_ERRORS, ParamAccess.WRITE, 2.0)])
+    b.enabled()
     b.tick(None, rejections=["crc"])
     assert b.fw.state == DeviceState.ENABLED
     b.tick(None, rejections=["crc"])
@@ -660,3 +663,65 @@ def test_firmware_params_validation():
     p.resolved(LIM)
     assert p.position_soft_limit_min is None  # resolved() copies, the template is untouched
     assert Mode.SPOOL_POSITION == DriveMode.SPOOL_POSITION and Mode.COIL_CURRENT == DriveMode.COIL_CURRENT
+
+
+# ----------------------------------------------------------------------------------------- guarded parameters
+GUARDED = [s for s in PARAM_TABLE.values() if s.guarded]
+
+
+def test_every_writable_parameter_is_guarded():
+    # protection parameters: watchdog, soft limits, pressure, divider, E2E limits, coil current
+    assert {s.index for s in GUARDED} == {s.index for s in PARAM_TABLE.values() if s.writable}
+    assert len(GUARDED) == 8
+
+
+@pytest.mark.parametrize("spec", GUARDED, ids=lambda s: s.name)
+def test_guarded_write_while_enabled_is_refused_and_allowed_when_disabled(spec):
+    lo, hi = spec.wire_range(LIM)
+    b = Bench().enabled()
+    before = _req(b, spec.index)["ParamValue"]
+    # a value valid on its own and different from the current one (soft limits: keep min < max)
+    value = {ParamIndex.POSITION_SOFT_LIMIT_MIN: 10.0, ParamIndex.POSITION_SOFT_LIMIT_MAX: 90.0}.get(
+        spec.index, hi if hi != before else lo
+    )
+    b.tick(SPOOL, requests=[ParamRequest(spec.index, ParamAccess.WRITE, value)])
+    (r,) = b.fw.param_responses
+    assert (r["ParamStatus"], r["ParamValue"]) == (ParamStatus.WRONG_STATE, before)
+    assert b.fw.state == DeviceState.ENABLED
+    assert b.fw.counters()["param_writes_refused_enabled"] == 1
+    b.tick(OFF)  # DISABLED: the same write is accepted
+    b.tick(OFF, requests=[ParamRequest(spec.index, ParamAccess.WRITE, value)])
+    (r,) = b.fw.param_responses
+    assert (r["ParamStatus"], r["ParamValue"]) == (ParamStatus.OK, value)
+
+
+def test_guarded_write_in_fault_is_accepted_and_invalid_value_is_out_of_range_while_enabled():
+    b = Bench().enabled()
+    b.tick(SPOOL, requests=[ParamRequest(ParamIndex.WATCHDOG_TIMEOUT, ParamAccess.WRITE, math.nan)])
+    assert b.fw.param_responses[0]["ParamStatus"] == ParamStatus.OUT_OF_RANGE
+    for _ in range(25):  # no command: the watchdog trips
+        b.tick()
+    b.faulted(FaultCode.COMMAND_TIMEOUT)
+    r = _req(b, ParamIndex.WATCHDOG_TIMEOUT, ParamAccess.WRITE, 100.0)
+    assert (r["ParamStatus"], r["ParamValue"]) == (ParamStatus.OK, 100.0)
+
+
+WIRE_FLOATS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=32),
+    st.integers(-5, 300).map(float),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 255), st.integers(0, 1), WIRE_FLOATS), min_size=1, max_size=40))
+def test_random_param_requests_while_enabled_change_no_guarded_parameter(requests):
+    b = Bench().enabled()
+    snapshot = {s.attr: getattr(b.fw.params, s.attr) for s in GUARDED}
+    for index, access, value in requests:
+        b.tick(SPOOL, requests=[ParamRequest(index, access, value)])
+        assert b.fw.state == DeviceState.ENABLED
+        (r,) = b.fw.param_responses  # exactly one answer to every request
+        assert r["ParamStatus"] in ParamStatus.__members__.values()
+        if access == ParamAccess.WRITE and index in PARAM_TABLE and PARAM_TABLE[index].guarded:
+            assert r["ParamStatus"] in (ParamStatus.WRONG_STATE, ParamStatus.OUT_OF_RANGE)
+    assert {s.attr: getattr(b.fw.params, s.attr) for s in GUARDED} == snapshot
