@@ -17,6 +17,8 @@ This module may import python-can, never the emulator, firmware_model or host_to
 from __future__ import annotations
 
 import argparse
+import inspect
+import ipaddress
 import os
 import re
 import socket
@@ -38,8 +40,10 @@ __all__ = [
     "BusError",
     "BusSpec",
     "add_bus_arguments",
+    "check_bus_kwargs",
     "default_interface",
     "enlarge_receive_buffer",
+    "leaves_host",
     "open_bus",
     "parse_kwarg",
     "parse_nodes",
@@ -76,6 +80,8 @@ class BusSpec:
     data_bitrate: int = DEFAULT_DATA_BITRATE
     kwargs: dict[str, Any] = field(default_factory=dict)
     reason: str = ""
+    #: set when ``--allow-network`` let a group that leaves the host through: the tools print it first
+    network_warning: str = ""
 
     def describe(self) -> str:
         extra = "".join(f" {k}={v}" for k, v in sorted(self.kwargs.items()))
@@ -105,6 +111,8 @@ class BusSpec:
         args = ["-i", self.interface, "-c", str(self.channel), "-b", str(self.bitrate)]
         if self.fd:
             args += ["--fd", "--data-bitrate", str(self.data_bitrate)]
+        if self.network_warning:
+            args.append("--allow-network")
         if self.kwargs:
             args += ["--bus-kwargs", *(f"{k}={v}" for k, v in self.kwargs.items())]
         return args
@@ -156,6 +164,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> Any:
         help=f"CAN FD data-phase bitrate in bit/s (default {DEFAULT_DATA_BITRATE})",
     )
     g.add_argument(
+        "--allow-network",
+        action="store_true",
+        help="allow a udp_multicast group that leaves this host (IPv4, or IPv6 scope above "
+        "interface-local ff01::/16, ff11::/16): 1 kHz traffic on the LAN, anyone on it can inject frames",
+    )
+    g.add_argument(
         "--bus-kwargs",
         nargs="+",
         type=parse_kwarg,
@@ -205,6 +219,63 @@ def default_interface() -> tuple[str, Any, str]:
     )
 
 
+def leaves_host(interface: str, channel: Any) -> str | None:
+    """Why a udp_multicast group's datagrams leave this host (None: they do not, or not udp_multicast).
+
+    Linux keeps only interface-local IPv6 groups (scope 1: ff01::/16, ff11::/16 and the other flag
+    combinations ffX1::/16) on the host; every IPv4 group and every wider IPv6 scope goes out on a link.
+    A channel that is no IP address is left to python-can to refuse."""
+    if interface != "udp_multicast":
+        return None
+    try:
+        addr = ipaddress.ip_address(str(channel).split("%", 1)[0])
+    except ValueError:
+        return None
+    if addr.version == 4:
+        return f"IPv4 group {channel} is sent on the network"
+    scope = addr.packed[1] & 0x0F
+    if addr.is_multicast and scope == 1:
+        return None
+    return f"IPv6 group {channel} (scope {scope:x}, not interface-local) is sent on the network"
+
+
+def check_bus_kwargs(interface: str, kwargs: dict[str, Any]) -> None:
+    """:class:`BusError` for a ``--bus-kwargs`` name the interface's ``can.Bus`` does not take.
+
+    python-can passes unknown keywords through to ``BusABC`` and ignores them, so a typo (``prot=43114``)
+    would silently run on the default port. Checked for interfaces whose constructor names all it takes
+    (no ``**kwargs`` passed on to a vendor library)."""
+    if not kwargs:
+        return
+    try:
+        module, cls_name = can.interfaces.BACKENDS[interface]
+        cls = getattr(__import__(module, fromlist=[cls_name]), cls_name)
+    except Exception:  # an interface that cannot even be imported: python-can names it when opening
+        return
+    if interface not in _KNOWN_KWARGS_INTERFACES:
+        return
+    known: set[str] = {"can_filters"}
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        try:
+            params = inspect.signature(init).parameters.values()
+        except (TypeError, ValueError):
+            continue
+        known |= {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    known -= {"self", "channel", "interface", "bustype"}
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise BusError(
+            f"--bus-kwargs {unknown[0]}: not an option of the {interface} bus "
+            f"(it takes: {', '.join(sorted(known))})"
+        )
+
+
+_KNOWN_KWARGS_INTERFACES = ("virtual", "udp_multicast", "socketcan")
+
+
 def resolve(
     interface: str | None = None,
     channel: Any = None,
@@ -212,9 +283,14 @@ def resolve(
     fd: bool | None = None,
     data_bitrate: int | None = None,
     kwargs: dict[str, Any] | None = None,
+    allow_network: bool = False,
 ) -> BusSpec:
-    """Command line > python-can configuration > project default; :class:`BusError` if unusable."""
+    """Command line > python-can configuration > project default; :class:`BusError` if unusable.
+
+    A udp_multicast group that leaves the host (:func:`leaves_host`) is refused unless ``allow_network``;
+    then the spec's ``network_warning`` says so."""
     kwargs = dict(kwargs or {})
+    given_kwargs = dict(kwargs)  # the python-can configuration's own keys are python-can's business
     reason = "given on the command line"
     configured: set[str] = set()  # which values came from the python-can configuration
     if interface is None:
@@ -242,6 +318,16 @@ def resolve(
         )
     if channel is None:
         channel = DEFAULT_CHANNELS.get(interface)
+    check_bus_kwargs(str(interface), given_kwargs)
+    why = leaves_host(str(interface), channel)
+    warning = ""
+    if why is not None:
+        if not allow_network:
+            raise BusError(
+                f"udp_multicast: {why} (1 kHz CAN traffic on the LAN, and anyone on it can inject frames); "
+                f"use an interface-local group such as {UDP_DEFAULT_GROUP}, or pass --allow-network"
+            )
+        warning = f"warning: --allow-network: {why}; anyone on that network can inject frames"
     return BusSpec(
         interface=str(interface),
         channel=channel,
@@ -252,6 +338,7 @@ def resolve(
         ),
         kwargs=kwargs,
         reason=reason,
+        network_warning=warning,
     )
 
 
@@ -277,6 +364,7 @@ def resolve_args(args: argparse.Namespace) -> BusSpec:
         fd=getattr(args, "fd", None),
         data_bitrate=getattr(args, "data_bitrate", None),
         kwargs=dict(getattr(args, "bus_kwargs", None) or []),
+        allow_network=bool(getattr(args, "allow_network", False)),
     )
 
 

@@ -31,6 +31,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,10 @@ class Emulator:
         faults: a scenario TOML path, or Fault objects / dicts (``{"type": "drop_feedback", ...}``).
         rate: tick rate [Hz]. duration: stop by itself after this many seconds of device time.
         process: realtime only — run ``ieha-emu run`` in a subprocess.
+        allow_network: accept a udp_multicast group that leaves this host (as ``--allow-network``).
+        outbox_limit: bus-free mode keeps at most this many sent frames for :meth:`received` (the oldest
+            go first, counted in ``outbox_dropped``), so a long run that only uses ``step()``'s return value
+            stays bounded in memory; 0 keeps none.
     """
 
     def __init__(
@@ -102,9 +107,13 @@ class Emulator:
         bus_kwargs: dict[str, Any] | None = None,
         bus_timeout: float = 10.0,
         log: Any = None,
+        allow_network: bool = False,
+        outbox_limit: int = 50_000,
     ) -> None:
         if mode not in ("realtime", "lockstep", "fast"):
             raise ValueError(f"mode must be realtime, lockstep or fast, got {mode!r}")
+        if isinstance(outbox_limit, bool) or not isinstance(outbox_limit, int) or outbox_limit < 0:
+            raise ValueError(f"outbox_limit must be an integer >= 0, got {outbox_limit!r}")
         self.mode = mode
         self.nodes = sorted(int(n) for n in nodes)
         self.rate = float(rate)
@@ -124,9 +133,12 @@ class Emulator:
         elif isinstance(bus, BusSpec):
             spec = bus
         elif isinstance(bus, dict):
-            spec = resolve(**{**bus, "bitrate": bitrate, "fd": fd, "kwargs": dict(bus_kwargs or {})})
+            spec = resolve(
+                **{**bus, "bitrate": bitrate, "fd": fd, "kwargs": dict(bus_kwargs or {})},
+                allow_network=allow_network,
+            )
         elif bus == "default":
-            spec = resolve(bitrate=bitrate, fd=fd, kwargs=dict(bus_kwargs or {}))
+            spec = resolve(bitrate=bitrate, fd=fd, kwargs=dict(bus_kwargs or {}), allow_network=allow_network)
         else:
             raise ValueError(f"bus must be 'default', None, a BusSpec or a dict, got {bus!r}")
         self.spec = spec
@@ -156,7 +168,8 @@ class Emulator:
         self._proc: subprocess.Popen | None = None
         self._error: BaseException | None = None
         self._inbox: list[can.Message] = []
-        self._outbox: list[can.Message] = []
+        self._outbox: deque[can.Message] = deque(maxlen=outbox_limit)
+        self.outbox_dropped = 0  # sent frames pushed out of the bounded outbox before received() took them
         self._pred: Callable[[Emulator], bool] | None = None
         self._pred_hit = threading.Event()
         self._metrics_file: str | None = None
@@ -255,8 +268,10 @@ class Emulator:
         self._inbox.extend(frames)
 
     def received(self) -> list[can.Message]:
-        """Bus-free mode: the frames the devices sent since the last call."""
-        out, self._outbox = self._outbox, []
+        """Bus-free mode: the frames the devices sent since the last call (at most ``outbox_limit``, the
+        newest; ``outbox_dropped`` counts the older ones it lost)."""
+        out = list(self._outbox)
+        self._outbox.clear()
         return out
 
     def step(
@@ -292,7 +307,11 @@ class Emulator:
             if self._pred is not None and self._pred(self):
                 self._pred_hit.set()
                 break
-        self._outbox.extend(out)
+        box = self._outbox
+        over = len(box) + len(out) - (box.maxlen or 0)
+        if over > 0:
+            self.outbox_dropped += over
+        box.extend(out)
         return out
 
     def _step_fast(self, n: int) -> list[can.Message]:
@@ -408,6 +427,8 @@ class Emulator:
         self._need_engine("counters")
         with self._lock:
             out = dict(self.engine.counters)
+        if self.spec is None:
+            out["api.outbox_dropped"] = self.outbox_dropped
         if self.run is not None:
             out.update(
                 {
@@ -466,6 +487,8 @@ class Emulator:
         ]
         if spec.fd:
             args += ["--fd", "--data-bitrate", str(spec.data_bitrate)]
+        if spec.network_warning:
+            args.append("--allow-network")
         if spec.kwargs:
             args += ["--bus-kwargs", *(f"{k}={v}" for k, v in spec.kwargs.items())]
         if self.cfg.duration_s:

@@ -102,6 +102,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             data_bitrate=spec.get("data_bitrate"),
             kwargs=spec["kwargs"],
             nodes=spec["nodes"],
+            allow_network=bool(getattr(args, "allow_network", False)),
         )
         extra.reason = "given with --bus"
         buses.append(extra)
@@ -206,6 +207,10 @@ class Run:
             except (ImportError, AttributeError):
                 self.configured.append({"load_pct": math.nan})
         self.started_wall = time.time()
+
+    def network_warnings(self) -> list[str]:
+        """``--allow-network`` let a group leave the host: the first lines of output, even with -q."""
+        return [f"ieha-emu: {link.spec.network_warning}" for link in self.links if link.spec.network_warning]
 
     def banner(self) -> list[str]:
         lines = []

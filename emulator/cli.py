@@ -155,6 +155,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (ValueError, OSError, BusError) as e:
         raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     log = sys.stderr
+    for line in run.network_warnings():
+        print(line, file=log, flush=True)
     if not args.quiet:
         for line in run.banner():
             print(line, file=log, flush=True)

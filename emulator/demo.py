@@ -28,6 +28,7 @@ from typing import Any
 from .buses import BusError, resolve_args
 
 EXIT_RUNTIME = 1
+EXIT_USAGE = 2
 
 
 class DemoError(RuntimeError):
@@ -72,13 +73,18 @@ def _json(p: subprocess.CompletedProcess, what: str) -> dict[str, Any]:
 
 def run_demo(args: argparse.Namespace) -> int:
     try:
-        return _demo(args)
+        spec = resolve_args(args)
+    except BusError as e:  # a bus option that cannot be used: a usage error, before anything runs
+        print(f"ieha-emu demo: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _demo(args, spec)
     except (DemoError, BusError) as e:
         print(f"ieha-emu demo: error: {e}", file=sys.stderr)
         return EXIT_RUNTIME
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _demo(args: argparse.Namespace, spec: Any) -> int:
     from .api import Emulator
 
     out = Path(args.out)
@@ -86,7 +92,8 @@ def _demo(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise DemoError(f"cannot create {out}: {e}") from None
-    spec = resolve_args(args)
+    if spec.network_warning:
+        print(f"ieha-emu demo: {spec.network_warning}", flush=True)
     print(f"ieha-emu demo: bus {spec.describe()} ({spec.reason})", flush=True)
     ctl = host_command()
     bargs = spec.cli_args()

@@ -192,3 +192,42 @@ def test_parse_nodes():
                      ("", "no nodes")):  # fmt: skip
         with pytest.raises(ValueError, match=msg):
             B.parse_nodes(bad)
+
+
+# ------------------------------------------------------------------------- groups that leave the host
+@pytest.mark.parametrize(
+    "group, local",
+    [
+        ("ff11::1e4a:1", True),
+        ("ff01::1", True),
+        ("ff31::1", True),  # flags P and T, scope 1
+        ("ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", False),  # python-can's default: site-local
+        ("ff02::1", False),
+        ("ff12::1e4a:1", False),
+        ("ff0e::1", False),
+        ("239.74.163.2", False),
+        ("224.0.0.1", False),
+    ],
+)
+def test_udp_multicast_groups_that_leave_the_host_need_allow_network(group, local):
+    from dbc.bus import BusError, leaves_host, resolve
+
+    assert (leaves_host("udp_multicast", group) is None) == local
+    if local:
+        assert resolve("udp_multicast", group).network_warning == ""
+        return
+    with pytest.raises(BusError, match="--allow-network"):
+        resolve("udp_multicast", group)
+    spec = resolve("udp_multicast", group, allow_network=True)
+    assert "--allow-network" in spec.network_warning
+    assert "--allow-network" in spec.cli_args()
+
+
+def test_unknown_bus_kwargs_are_refused():
+    from dbc.bus import BusError, resolve
+
+    with pytest.raises(BusError, match="prot"):
+        resolve("udp_multicast", "ff11::1e4a:1", kwargs={"prot": 43114})
+    with pytest.raises(BusError, match="rx_queue"):
+        resolve("virtual", "x", kwargs={"rx_queue": 3})
+    assert resolve("udp_multicast", "ff11::1e4a:1", kwargs={"port": 43114, "hop_limit": 1}).kwargs

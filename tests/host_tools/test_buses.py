@@ -49,10 +49,10 @@ def test_python_can_environment_config(no_config, monkeypatch):
 def test_command_line_wins(no_config, monkeypatch):
     monkeypatch.setenv("CAN_INTERFACE", "socketcan")
     spec = buses.resolve(
-        _args("-i", "virtual", "-c", "x", "-b", "500000", "--fd", "--bus-kwargs", "port=1234")
+        _args("-i", "virtual", "-c", "x", "-b", "500000", "--fd", "--bus-kwargs", "rx_queue_size=1234")
     )
     assert (spec.interface, spec.channel, spec.bitrate, spec.fd) == ("virtual", "x", 500000, True)
-    assert spec.kwargs == {"port": 1234}
+    assert spec.kwargs == {"rx_queue_size": 1234}
     assert "500/5000 kbit/s" in spec.describe()
 
 
