@@ -31,6 +31,8 @@ from can.util import cast_from_string
 from .codec import NODES
 
 __all__ = [
+    "BIT_RATE_RANGE",
+    "DATA_BIT_RATE_RANGE",
     "DEFAULT_BITRATE",
     "DEFAULT_CHANNELS",
     "DEFAULT_DATA_BITRATE",
@@ -53,6 +55,9 @@ __all__ = [
 ]
 
 DEFAULT_BITRATE = 1_000_000  # "Baudrate" of both DBC profiles
+#: bit rates CAN runs at (ISO 11898: 1 Mbit/s tops the nominal phase; FD data phases reach ~8-12 Mbit/s)
+BIT_RATE_RANGE = (1_000, 1_000_000)
+DATA_BIT_RATE_RANGE = (1_000, 16_000_000)
 DEFAULT_DATA_BITRATE = 5_000_000  # "BaudrateCANFD" of the FD profile (ieha_fd.dbc)
 VCAN_SYSFS = "/sys/class/net/vcan0"
 UDP_DEFAULT_GROUP = "ff11::1e4a:1"  # interface-local: never leaves the host ("1e4a": IEHA)
@@ -331,10 +336,11 @@ def resolve(
     return BusSpec(
         interface=str(interface),
         channel=channel,
-        bitrate=_bit_rate("bitrate", bitrate, DEFAULT_BITRATE, "bitrate" in configured),
+        bitrate=_bit_rate("bitrate", bitrate, DEFAULT_BITRATE, "bitrate" in configured, BIT_RATE_RANGE),
         fd=bool(fd),
         data_bitrate=_bit_rate(
-            "data bitrate", data_bitrate, DEFAULT_DATA_BITRATE, "data_bitrate" in configured
+            "data bitrate", data_bitrate, DEFAULT_DATA_BITRATE, "data_bitrate" in configured,
+            DATA_BIT_RATE_RANGE,
         ),
         kwargs=kwargs,
         reason=reason,
@@ -342,16 +348,18 @@ def resolve(
     )
 
 
-def _bit_rate(what: str, value: Any, default: int, configured: bool) -> int:
+def _bit_rate(what: str, value: Any, default: int, configured: bool, span: tuple[int, int]) -> int:
     if value is None:
         return default
     try:
         rate = int(value)
     except (TypeError, ValueError):
         rate = 0
+    where = " (from the python-can configuration)" if configured else ""
     if rate <= 0 or (rate != value and not isinstance(value, str)):
-        where = " (from the python-can configuration)" if configured else ""
         raise BusError(f"{what} {value!r}{where} is not a positive whole number of bit/s")
+    if not span[0] <= rate <= span[1]:
+        raise BusError(f"{what} {value!r}{where}: a CAN bus runs at {span[0]}..{span[1]} bit/s")
     return rate
 
 

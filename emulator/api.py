@@ -38,9 +38,9 @@ from typing import Any
 
 import can
 
-from .app import Run, RunConfig, load_firmware_params, load_params
+from .app import Run, RunConfig, load_firmware_params, load_params, validate_config
 from .buses import BusSpec, resolve
-from .faults import Fault, load_scenario, make_fault
+from .faults import Fault, check_force, load_scenario, make_fault
 
 SYNC_ID = 0x080
 
@@ -160,6 +160,7 @@ class Emulator:
             tx_phase_us=tx_phase_us,
             bus_timeout_s=bus_timeout,
         )
+        validate_config(self.cfg)  # everything a run cannot honour fails here, not in start()
         self._params_arg, self._fw_arg, self._faults_arg = params, firmware_params, faults
         self._lock = threading.Lock()
         self._tick_cv = threading.Condition()
@@ -418,6 +419,7 @@ class Emulator:
     def set_external_force(self, node: int, newtons: float) -> None:
         """External load force F_c [N] on ``node`` from the next tick (persists until changed)."""
         self._need_engine("set_external_force()")
+        check_force(newtons, "set_external_force")
         with self._lock:
             self.engine.set_external_force(node, newtons)
 

@@ -47,6 +47,67 @@ class RunConfig:
     ring: int = 1 << 17
 
 
+#: tick rates the loop can honour: the device model's tick is 1 ms of device time whatever the rate, and
+#: a realtime period under 100 µs leaves no time for a 16-node tick; below 1 Hz nothing is observable
+RATE_RANGE_HZ = (1.0, 10_000.0)
+#: per-tick metrics ring: at least one tick, at most 2^22 (~70 min at 1 kHz, ~200 MB of ring)
+RING_RANGE = (1, 1 << 22)
+
+
+def validate_config(cfg: RunConfig) -> None:
+    """ValueError (one line, with the reason) for anything in ``cfg`` a run cannot honour — before the run."""
+    lo, hi = RATE_RANGE_HZ
+    if not (isinstance(cfg.rate, int | float) and lo <= cfg.rate <= hi):
+        raise ValueError(f"--rate {cfg.rate:g} Hz: the tick rate must be {lo:g}..{hi:g} Hz")
+    period_us = 1e6 / cfg.rate
+    if not 0 <= cfg.margin_us < period_us:
+        raise ValueError(
+            f"--margin-us {cfg.margin_us:g}: the spin margin must be >= 0 and shorter than the tick period "
+            f"({period_us:g} µs at {cfg.rate:g} Hz)"
+        )
+    if cfg.tx_phase_us is not None and not 0 <= cfg.tx_phase_us < period_us:
+        raise ValueError(
+            f"--tx-phase-us {cfg.tx_phase_us:g}: must be >= 0 and shorter than the tick period "
+            f"({period_us:g} µs)"
+        )
+    r_lo, r_hi = RING_RANGE
+    if isinstance(cfg.ring, bool) or not isinstance(cfg.ring, int) or not r_lo <= cfg.ring <= r_hi:
+        raise ValueError(f"--ring {cfg.ring}: the per-tick ring must hold {r_lo}..{r_hi} ticks")
+    if cfg.duration_s is not None and not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
+        raise ValueError(f"--duration {cfg.duration_s}: must be a positive number of seconds")
+    if not (math.isfinite(cfg.bus_timeout_s) and cfg.bus_timeout_s > 0):
+        raise ValueError(f"--bus-timeout {cfg.bus_timeout_s}: must be a positive number of seconds")
+    if cfg.rt and not 1 <= cfg.rt_priority <= 99:
+        raise ValueError(f"--rt-priority {cfg.rt_priority}: SCHED_FIFO priorities are 1..99")
+    if cfg.cpu is not None and not 0 <= cfg.cpu < (os.cpu_count() or 1):
+        raise ValueError(f"--cpu {cfg.cpu}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
+        raise ValueError(f"--seed {cfg.seed!r}: must be an integer >= 0")
+    bad = [n for n in cfg.nodes if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 16]
+    if bad or not cfg.nodes or len(set(cfg.nodes)) != len(cfg.nodes):
+        raise ValueError(f"nodes {cfg.nodes}: node IDs must be distinct integers 1..16")
+    check_firmware_params(cfg.firmware_params, cfg.params, cfg.nodes)
+
+
+def check_firmware_params(fw: Any, params: Any, nodes: list[int]) -> None:
+    """ValueError unless each node's firmware parameters fit its actuator (soft limits inside the stroke,
+    coil current limit <= i_max, pressure limit <= the transducer's full scale)."""
+    from firmware_model.device_params import ActuatorLimits, FirmwareParams
+    from firmware_model.params import IEHAParams
+
+    n = len(nodes)
+    plants = params if isinstance(params, list | tuple) else [params] * n
+    fws = fw if isinstance(fw, list | tuple) else [fw] * n
+    if len(plants) != n or len(fws) != n:
+        raise ValueError(f"per-node parameter lists need one entry per node ({n} nodes)")
+    for node, p, f in zip(nodes, plants, fws, strict=True):
+        limits = ActuatorLimits.from_plant_params(p if p is not None else IEHAParams())
+        try:
+            (f if f is not None else FirmwareParams()).resolved(limits)
+        except ValueError as e:
+            raise ValueError(f"--firmware-params (node {node}): {e}") from None
+
+
 def load_params(p: Any) -> Any:
     """IEHAParams from an object, a TOML path, or None; ValueError with one line otherwise."""
     from firmware_model.params import IEHAParams, ParamError
@@ -70,6 +131,8 @@ def load_firmware_params(p: Any) -> Any:
     if isinstance(p, list | tuple):
         return [load_firmware_params(x) for x in p]
     path = Path(p)
+    if path.is_dir():
+        raise ValueError(f"--firmware-params {path}: is a folder, not a TOML file")
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
@@ -115,7 +178,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     faults += [parse_cli_fault(t, args.rate) for t in args.fault]
     if args.mode != "realtime" and args.rt:
         raise ValueError("--rt only makes sense with --mode realtime")
-    return RunConfig(
+    cfg = RunConfig(
         buses=buses,
         nodes=args.nodes,
         mode=args.mode,
@@ -133,8 +196,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         rt_priority=args.rt_priority,
         cpu=args.cpu,
         bus_timeout_s=args.bus_timeout,
-        ring=args.ring or 1,
+        ring=args.ring,
     )
+    validate_config(cfg)
+    return cfg
 
 
 def build_run(args: argparse.Namespace) -> Run:

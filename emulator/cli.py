@@ -151,6 +151,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .runner import BusLost
 
     try:
+        if args.metrics:
+            cli_types.check_output(args.metrics, (".json",), "--metrics")
+        if args.csv:
+            cli_types.check_output(args.csv, (".csv",), "--csv")
         run = build_run(args)
     except (ValueError, OSError, BusError) as e:
         raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None

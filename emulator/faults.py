@@ -83,6 +83,32 @@ JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
 FORCE_PROFILES = ("constant", "step", "sine", "ramp", "table")
 
 
+#: |F| of an external load force: 17x what 250 bar on the piston (S_c = 2.356 cm²) holds; beyond it the
+#: plant's numbers, not the firmware, decide what happens
+MAX_FORCE_N = 1e5
+#: largest meaningful |bias| or noise std per sensor (SI): a few times each sensor's range
+SENSOR_SCALE = {
+    "position": 1.0,
+    "velocity": 100.0,
+    "p_a": 1e8,
+    "p_b": 1e8,
+    "spool_position": 1e-2,
+    "eccentricity": 1e-2,
+    "coil_current": 100.0,
+    "supply_pressure": 1e8,
+    "oil_temperature": 1000.0,
+}
+#: longest delay or jitter a fault may add to a frame: 1 s (the watchdog is at most 1 s)
+MAX_DELAY_US = 1e6
+MAX_DELAY_TICKS = 10_000
+
+
+def check_force(newtons: Any, where: str) -> float:
+    """A finite external force within ±MAX_FORCE_N, else FaultError (one line)."""
+    return _num(where, "force", newtons, -MAX_FORCE_N, MAX_FORCE_N,
+                "an external force beyond 17x what 250 bar on the piston holds")
+
+
 class FaultError(ValueError):
     """A scenario that cannot be used; one line naming the file, the entry and the field."""
 
@@ -172,11 +198,18 @@ def make_fault(entry: dict[str, Any], rate: float = 1000.0, where: str = "fault"
     return Fault(type=ftype, nodes=nodes, start_tick=start, duration_ticks=duration, params=params)
 
 
-def _num(where: str, name: str, v: Any, lo: float | None = None, hi: float | None = None) -> float:
+def _num(
+    where: str, name: str, v: Any, lo: float | None = None, hi: float | None = None, why: str = ""
+) -> float:
     if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
         raise FaultError(f"{where}: {name} must be a finite number, got {v!r}")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise FaultError(f"{where}: {name} must be in [{lo}, {hi}], got {v!r}")
+        if lo is not None and hi is not None:
+            bound = f"in [{lo:g}, {hi:g}]"
+        else:
+            bound = f">= {lo:g}" if lo is not None else f"<= {hi:g}"
+        reason = f" ({why})" if why else ""
+        raise FaultError(f"{where}: {name} must be {bound}, got {v!r}{reason}")
     return float(v)
 
 
@@ -186,10 +219,12 @@ def _check_params(ftype: str, p: dict[str, Any], where: str) -> None:
     if ftype == "delay_feedback":
         if (p["delay_ticks"] is None) == (p["delay_us"] is None):
             raise FaultError(f"{where}: delay_feedback needs exactly one of delay_ticks, delay_us")
-        if p["delay_ticks"] is not None and (not isinstance(p["delay_ticks"], int) or p["delay_ticks"] < 0):
-            raise FaultError(f"{where}: delay_ticks must be an integer >= 0")
+        dt = p["delay_ticks"]
+        bad = not isinstance(dt, int) or isinstance(dt, bool) or not 0 <= dt <= MAX_DELAY_TICKS
+        if dt is not None and bad:
+            raise FaultError(f"{where}: delay_ticks must be an integer 0..{MAX_DELAY_TICKS}")
         if p["delay_us"] is not None:
-            p["delay_us"] = _num(where, "delay_us", p["delay_us"], 0.0)
+            p["delay_us"] = _num(where, "delay_us", p["delay_us"], 0.0, MAX_DELAY_US)
     elif ftype == "duplicate_feedback":
         if not isinstance(p["copies"], int) or not 1 <= p["copies"] <= 10:
             raise FaultError(f"{where}: copies must be an integer 1..10")
@@ -197,7 +232,7 @@ def _check_params(ftype: str, p: dict[str, Any], where: str) -> None:
         if p["distribution"] not in JITTER_DISTRIBUTIONS:
             raise FaultError(f"{where}: distribution must be one of {', '.join(JITTER_DISTRIBUTIONS)}")
         for k in ("low_us", "high_us", "mean_us", "std_us"):
-            p[k] = _num(where, k, p[k], 0.0)
+            p[k] = _num(where, k, p[k], 0.0, MAX_DELAY_US)
         if p["low_us"] > p["high_us"]:
             raise FaultError(f"{where}: low_us must be <= high_us")
     elif ftype in ("corrupt_crc", "corrupt_counter"):
@@ -211,16 +246,23 @@ def _check_params(ftype: str, p: dict[str, Any], where: str) -> None:
         if key is not None:
             if p[key] is None:
                 raise FaultError(f"{where}: {ftype} needs {key} (SI units: m, m/s, Pa, A)")
-            p[key] = _num(where, key, p[key], 0.0 if ftype == "sensor_noise" else None)
+            scale = SENSOR_SCALE[p["sensor"]]
+            p[key] = _num(where, key, p[key], 0.0 if ftype == "sensor_noise" else -scale, scale,
+                          f"a few times the {p['sensor']} sensor's range, SI")
     elif ftype == "leakage":
-        p["factor"] = _num(where, "factor", p["factor"], 0.0)
+        p["factor"] = _num(where, "factor", p["factor"], 0.0, 1e6)
     elif ftype == "supply_loss":
         p["factor"] = _num(where, "factor", p["factor"], 0.0, 1.0)
     elif ftype == "external_force":
         if p["profile"] not in FORCE_PROFILES:
             raise FaultError(f"{where}: profile must be one of {', '.join(FORCE_PROFILES)}")
-        for k in ("newtons", "amplitude", "freq_hz", "offset", "rate"):
-            p[k] = _num(where, k, p[k])
+        why = "an external force beyond 17x what 250 bar on the piston holds"
+        for k in ("newtons", "amplitude", "offset"):
+            p[k] = _num(where, k, p[k], -MAX_FORCE_N, MAX_FORCE_N, why)
+        if abs(p["offset"]) + abs(p["amplitude"]) > MAX_FORCE_N:
+            raise FaultError(f"{where}: |offset| + |amplitude| must be <= {MAX_FORCE_N:g} N ({why})")
+        p["freq_hz"] = _num(where, "freq_hz", p["freq_hz"], 0.0, 500.0, "at most the Nyquist rate of 1 kHz")
+        p["rate"] = _num(where, "rate", p["rate"], -MAX_FORCE_N, MAX_FORCE_N, "N/s")
         if p["profile"] == "table":
             pts = p["points"]
             if (
@@ -230,8 +272,8 @@ def _check_params(ftype: str, p: dict[str, Any], where: str) -> None:
             ):
                 raise FaultError(f"{where}: table profile needs points = [[t_s, newtons], ...]")
             for q in pts:
-                _num(where, "points", q[0])
-                _num(where, "points", q[1])
+                _num(where, "points", q[0], 0.0)
+                _num(where, "points", q[1], -MAX_FORCE_N, MAX_FORCE_N, why)
             if any(b[0] < a[0] for a, b in itertools.pairwise(pts)):
                 raise FaultError(f"{where}: table points must be sorted by time")
 

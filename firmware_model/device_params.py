@@ -16,9 +16,9 @@ because one DBC signal cannot carry a different physical unit per index.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import IntEnum
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from firmware_model.params import IEHAParams
@@ -130,6 +130,20 @@ class ActuatorLimits:
                 raise ValueError(f"ActuatorLimits.{name} must be > 0")
 
 
+def _c(default: float | None, lo: float, hi: float, what: str) -> Any:
+    """A firmware build constant with its meaningful range (inclusive) and what it is, for the message."""
+    return field(default=default, metadata={"range": (lo, hi, what)})
+
+
+_INTEGER = frozenset(
+    {"feedback_rate_divider", "e2e_max_counter_delta", "e2e_max_consecutive_errors", "boot_ticks",
+     "pressure_debounce_ticks", "supply_debounce_ticks", "limit_debounce_ticks", "stuck_ticks"}
+)
+_OPTIONAL = frozenset(
+    {"position_soft_limit_min", "position_soft_limit_max", "coil_current_limit", "end_stop_speed_max"}
+)
+
+
 @dataclass(slots=True)
 class FirmwareParams:
     """Firmware configuration, SI. ``None`` means "derive from the actuator" (see :meth:`resolved`).
@@ -186,24 +200,47 @@ class FirmwareParams:
     e2e_max_consecutive_errors: int = 5
     coil_current_limit: float | None = None
 
-    boot_ticks: int = 50
-    i2t_overload_time: float = 0.5
-    i2t_reset_fraction: float = 0.5
-    pressure_debounce_ticks: int = 3
-    pressure_reset_fraction: float = 0.9
-    supply_loss_fraction: float = 0.5
-    supply_debounce_ticks: int = 10
-    limit_debounce_ticks: int = 3
-    limit_velocity_epsilon: float = 1e-3
-    end_stop_zone: float = 10e-3
-    end_stop_speed_max: float | None = None
-    position_range_margin: float = 2e-3
-    max_position_accel: float = 1000.0
-    max_velocity: float = 10.0
-    pressure_range_margin: float = 0.5e5
-    stuck_ticks: int = 100
-    stuck_eccentricity_fraction: float = 0.5
-    soft_limit_margin: float = 5e-3
+    # build constants: (default, lo, hi, what) — the meaningful range, checked on construction
+    boot_ticks: int = _c(50, 0, 10_000, "ticks in BOOT")
+    i2t_overload_time: float = _c(0.5, 1e-3, 100.0, "I²t overload time [s]")
+    i2t_reset_fraction: float = _c(0.5, 0.0, 1.0, "I²t reset fraction")
+    pressure_debounce_ticks: int = _c(3, 1, 1000, "over-pressure debounce [ticks]")
+    pressure_reset_fraction: float = _c(0.9, 0.0, 1.0, "over-pressure reset fraction")
+    supply_loss_fraction: float = _c(0.5, 0.0, 1.0, "supply-loss fraction")
+    supply_debounce_ticks: int = _c(10, 1, 10_000, "supply-loss debounce [ticks]")
+    limit_debounce_ticks: int = _c(3, 1, 1000, "limit debounce [ticks]")
+    limit_velocity_epsilon: float = _c(1e-3, 0.0, 1.0, "limit velocity epsilon [m/s]")
+    end_stop_zone: float = _c(10e-3, 0.0, 0.5, "end-stop zone [m]")
+    end_stop_speed_max: float | None = _c(None, 1e-5, 100.0, "end-stop speed [m/s]")
+    position_range_margin: float = _c(2e-3, 0.0, 0.5, "position range margin [m]")
+    max_position_accel: float = _c(1000.0, 1.0, 1e7, "plausible acceleration [m/s²]")
+    max_velocity: float = _c(10.0, 1e-3, 1000.0, "plausible velocity [m/s]")
+    pressure_range_margin: float = _c(0.5e5, 0.0, 1e7, "pressure range margin [Pa]")
+    stuck_ticks: int = _c(100, 1, 1_000_000, "stuck detection [ticks]")
+    stuck_eccentricity_fraction: float = _c(0.5, 0.0, 1.5, "stuck eccentricity fraction")
+    soft_limit_margin: float = _c(5e-3, 0.0, 0.5, "soft-limit margin [m]")
+
+    def __post_init__(self) -> None:
+        """Types and finiteness of every field, the ranges of the build constants; the bus-accessible
+        ones' ranges depend on the actuator and are checked by :meth:`resolved`."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            optional = f.name in _OPTIONAL
+            if v is None and optional:
+                continue
+            integer = f.name in _INTEGER
+            kind = "an integer" if integer else "a number"
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"{f.name} = {v!r}: expected {kind}, got {type(v).__name__}")
+            if not math.isfinite(v):
+                raise ValueError(f"{f.name} = {v!r}: must be finite")
+            if integer and v != int(v):
+                raise ValueError(f"{f.name} = {v!r}: expected an integer")
+            rng = f.metadata.get("range")
+            if rng is not None and not rng[0] <= v <= rng[1]:
+                raise ValueError(f"{f.name} = {v!r}: {rng[2]} must be {rng[0]:g}..{rng[1]:g}")
+            if integer:
+                setattr(self, f.name, int(v))
 
     def resolved(self, limits: ActuatorLimits) -> FirmwareParams:
         """A copy with every ``None`` replaced by its actuator-derived default; ValueError if inconsistent."""
@@ -219,10 +256,15 @@ class FirmwareParams:
         for spec in PARAM_TABLE.values():
             if spec.attr is None:
                 continue
-            wire = spec.to_wire(getattr(p, spec.attr))
+            si = getattr(p, spec.attr)
+            wire = spec.to_wire(si)
             lo, hi = spec.wire_range(limits)
             if not lo <= wire <= hi:
-                raise ValueError(f"FirmwareParams.{spec.attr} = {wire} {spec.unit} outside [{lo}, {hi}]")
+                unit = "" if spec.unit == "-" else f" {spec.unit}"
+                raise ValueError(
+                    f"{spec.attr} = {si!r} (SI) is {wire:g}{unit} on the bus: {spec.name} must be "
+                    f"{lo:g}..{hi:g}{unit} for this actuator"
+                )
         if not p.position_soft_limit_min < p.position_soft_limit_max:
             raise ValueError("FirmwareParams: position_soft_limit_min must be < position_soft_limit_max")
         if p.boot_ticks < 0 or p.stuck_ticks < 1:

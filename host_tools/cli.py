@@ -18,7 +18,7 @@ from typing import Any
 
 from dbc import cli_types
 
-from . import buses
+from . import buses, cli_checks
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -110,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--no-reset", action="store_true", help="do not reset a device found in FAULT; fail")
     t.add_argument("--e2e-max-delta", type=_pos_int, default=3, help="accepted Feedback counter advance (3)")
+    t.add_argument(
+        "--allow-saturation",
+        action="store_true",
+        help="run a trajectory beyond the stroke or the actuator's top speed (K_q · X_max) anyway",
+    )
     t.add_argument("--max-rms", type=_pos_float, metavar="M", help="exit 1 if the RMS error exceeds M metres")
     t.add_argument(
         "--max-error", type=_pos_float, metavar="M", help="exit 1 if the max error exceeds M metres"
@@ -174,12 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
     j.add_argument(
         "-b",
         "--bitrate",
-        type=int,
+        type=cli_types.bit_rate,
         help=f"nominal bitrate for bus load (default: header, else {buses.DEFAULT_BITRATE})",
     )
     j.add_argument(
         "--data-bitrate",
-        type=int,
+        type=cli_types.data_bit_rate,
         help=f"CAN FD data bitrate (default: header, else {buses.DEFAULT_DATA_BITRATE})",
     )
     j.add_argument(
@@ -309,13 +314,14 @@ def cmd_track(args: argparse.Namespace) -> int:
     from .traces import BackgroundWriter, TraceError, TraceHeader, TraceWriter
 
     try:
-        trajs = _node_trajectories(args.nodes, args.trajectory or ["step:0.005"], args.duration)
+        trajs = trajectories.per_node(args.nodes, args.trajectory or ["step:0.005"], args.duration)
         kw: dict[str, Any] = {"kp": args.kp, "ki": args.ki, "kd": args.kd, "kff": args.kff}
         if args.flow_gain:
             kw["flow_gain"] = args.flow_gain
         if args.x_max:
             kw["x_max"] = args.x_max
         gains = Gains(**kw)
+        cli_checks.trajectories_feasible(trajs, args, gains.flow_gain * gains.x_max)
     except (trajectories.TrajectoryError, ValueError) as e:
         raise UsageError(str(e)) from None
     from .record import RCVBUF
@@ -376,36 +382,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     if failed:
         raise CheckFailed("; ".join(failed))
     return EXIT_OK
-
-
-def _node_trajectories(nodes: list[int], specs: list[str], duration: float):
-    from .trajectories import TrajectoryError, parse
-
-    named: dict[int, str] = {}
-    plain: list[str] = []
-    for s in specs:
-        head, sep, rest = s.partition("=")
-        if sep and head.strip().isdigit():
-            named[int(head)] = rest
-        else:
-            plain.append(s)
-    out = {}
-    if plain and len(plain) not in (1, len(nodes)):
-        raise TrajectoryError(
-            f"{len(plain)} trajectories for {len(nodes)} nodes: give one, one per node, or NODE=SPEC"
-        )
-    for idx, n in enumerate(nodes):
-        if n in named:
-            spec = named[n]
-        elif plain:
-            spec = plain[0] if len(plain) == 1 else plain[idx]
-        else:
-            raise TrajectoryError(f"no trajectory for node {n}")
-        out[n] = parse(spec, duration)
-    for n in named:
-        if n not in nodes:
-            raise TrajectoryError(f"trajectory given for node {n}, which is not in --node")
-    return out
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -479,15 +455,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from . import verify
 
     trace = _load_trace(args.file)
-    tols: dict[str, float] = {}
-    for t in args.tol:
-        name, sep, val = t.partition("=")
-        try:
-            if not sep:
-                raise ValueError
-            tols[name.strip()] = float(val)
-        except ValueError:
-            raise UsageError(f"--tol {t!r}: expected SIGNAL=VALUE (SI)") from None
+    tols = cli_checks.tolerances(args.tol)  # checked up front by main(): cannot fail here
     try:
         result = verify.verify(
             trace,
@@ -508,6 +476,10 @@ def cmd_jitter(args: argparse.Namespace) -> int:
     from . import jitter
 
     trace = _load_trace(args.file)
+    try:
+        cli_checks.jitter_window(args.window, trace.frames)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     bus = (trace.header.bus if trace.header else None) or {}
     bitrate = args.bitrate or bus.get("bitrate") or buses.DEFAULT_BITRATE
     data_bitrate = args.data_bitrate or bus.get("data_bitrate") or buses.DEFAULT_DATA_BITRATE
@@ -579,6 +551,10 @@ COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        try:
+            cli_checks.check(args)  # every argument judged before a bus, a trace or a model is touched
+        except ValueError as e:
+            raise UsageError(str(e).splitlines()[0]) from None
         return COMMANDS[args.command](args)
     except UsageError as e:
         print(f"ieha-ctl {args.command}: error: {e}", file=sys.stderr)

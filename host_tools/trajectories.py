@@ -266,3 +266,96 @@ def parse(spec: str, duration: float | None = None) -> Trajectory:
         f"unknown trajectory {spec!r}: use step:AMP, ramp:RATE, sine:AMP:FREQ, chirp:AMP:F0:F1, "
         "trapezoid:DIST:VMAX:AMAX, file:PATH.csv or hold"
     )
+
+
+def check_feasible(
+    traj: Trajectory,
+    duration: float,
+    stroke: float,
+    v_max: float,
+    absolute: bool = False,
+    rate: float = 1000.0,
+) -> None:
+    """TrajectoryError unless ``traj`` stays within what the actuator can do over ``duration`` s: a
+    reference velocity |Ẏ*| <= ``v_max`` [m/s] (K_q · X_max: the pump's flow at full eccentricity), a
+    travel (the span of Y* offsets, with 0 the start; with ``absolute``, Y* itself) inside the ``stroke``
+    [m], and a frequency at most half the control ``rate``. Beyond them the controller only saturates and
+    the run measures the saturation, not the firmware. Exact for the built-in shapes (their peaks in
+    closed form), the table's own samples for a file."""
+    peak, lo, hi, freq = _extent(traj, max(duration, 0.0))
+    hint = "lower the amplitude or frequency, or pass --allow-saturation"
+    if not all(math.isfinite(x) for x in (peak, lo, hi)):
+        raise TrajectoryError(f"trajectory {traj.spec!r}: not finite over the run")
+    if peak > v_max * (1.0 + 1e-9):
+        raise TrajectoryError(
+            f"trajectory {traj.spec!r}: peak velocity {peak:.3g} m/s exceeds the {v_max:.3g} m/s the "
+            f"actuator can do (K_q · X_max, pump at full eccentricity); {hint}"
+        )
+    if freq > rate / 2:
+        raise TrajectoryError(
+            f"trajectory {traj.spec!r}: {freq:g} Hz is above half the {rate:g} Hz control rate; {hint}"
+        )
+    if absolute and (lo < 0.0 or hi > stroke):
+        raise TrajectoryError(
+            f"trajectory {traj.spec!r}: absolute positions {lo:g}..{hi:g} m leave the stroke "
+            f"0..{stroke:g} m (pass --allow-saturation to run it anyway)"
+        )
+    travel = max(hi, 0.0) - min(lo, 0.0)
+    if not absolute and travel > stroke:
+        raise TrajectoryError(
+            f"trajectory {traj.spec!r}: travel {travel:g} m exceeds the {stroke:g} m stroke "
+            "(pass --allow-saturation to run it anyway)"
+        )
+
+
+def _extent(traj: Trajectory, duration: float) -> tuple[float, float, float, float]:
+    """(peak |Ẏ*|, min Y*, max Y*, highest frequency) over [0, duration]."""
+    if isinstance(traj, Step):
+        return 0.0, min(traj.amplitude, 0.0), max(traj.amplitude, 0.0), 0.0
+    if isinstance(traj, Ramp):
+        end = traj.rate * max(duration - traj.t0, 0.0)
+        return abs(traj.rate), min(end, 0.0), max(end, 0.0), 0.0
+    if isinstance(traj, Sine):
+        a = abs(traj.amplitude)
+        return a * 2.0 * math.pi * traj.freq, -a, a, traj.freq
+    if isinstance(traj, Chirp):
+        a, f = abs(traj.amplitude), max(traj.f0, traj.f1)
+        return a * 2.0 * math.pi * f, -a, a, f
+    if isinstance(traj, Trapezoid):
+        d = abs(traj.distance)
+        v = min(traj.vmax, math.sqrt(d * traj.amax))
+        return v, min(traj.distance, 0.0), max(traj.distance, 0.0), 0.0
+    if isinstance(traj, Tabulated):
+        y, v = np.asarray(traj.y), np.asarray(traj.v)
+        return float(np.abs(v).max()), float(y.min()), float(y.max()), 0.0
+    return 0.0, 0.0, 0.0, 0.0  # Hold
+
+
+def per_node(nodes: list[int], specs: list[str], duration: float) -> dict[int, Trajectory]:
+    """``--trajectory`` values -> one trajectory per node: one spec for all, one per node in order, or
+    NODE=SPEC."""
+    named: dict[int, str] = {}
+    plain: list[str] = []
+    for s in specs:
+        head, sep, rest = s.partition("=")
+        if sep and head.strip().isdigit():
+            named[int(head)] = rest
+        else:
+            plain.append(s)
+    out: dict[int, Trajectory] = {}
+    if plain and len(plain) not in (1, len(nodes)):
+        raise TrajectoryError(
+            f"{len(plain)} trajectories for {len(nodes)} nodes: give one, one per node, or NODE=SPEC"
+        )
+    for idx, n in enumerate(nodes):
+        if n in named:
+            spec = named[n]
+        elif plain:
+            spec = plain[0] if len(plain) == 1 else plain[idx]
+        else:
+            raise TrajectoryError(f"no trajectory for node {n}")
+        out[n] = parse(spec, duration)
+    for n in named:
+        if n not in nodes:
+            raise TrajectoryError(f"trajectory given for node {n}, which is not in --node")
+    return out

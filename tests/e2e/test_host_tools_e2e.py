@@ -66,8 +66,8 @@ def test_track_free_running(procs, bus, tmp_path, run_ctl_json):
 
 
 def test_track_sync_is_deterministic(procs, bus, tmp_path, run_ctl_json):
-    r1, t1 = _lockstep_run(procs, bus, tmp_path, run_ctl_json, "a", trajectory="sine:0.001:3")
-    r2, t2 = _lockstep_run(procs, bus, tmp_path, run_ctl_json, "b", trajectory="sine:0.001:3")
+    r1, t1 = _lockstep_run(procs, bus, tmp_path, run_ctl_json, "a", trajectory="sine:0.001:2")
+    r2, t2 = _lockstep_run(procs, bus, tmp_path, run_ctl_json, "b", trajectory="sine:0.001:2")
     assert r1["mode"] == "sync" and r1["missed_feedback"] == 0 == r2["missed_feedback"]
     for key in ("rms_error_m", "max_error_m", "final_error_m"):
         assert r1[key] == r2[key]
