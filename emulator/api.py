@@ -38,7 +38,7 @@ from typing import Any
 
 import can
 
-from .app import Run, RunConfig, load_firmware_params, load_params, validate_config
+from .app import Run, RunConfig, default_margin_us, load_firmware_params, load_params, validate_config
 from .buses import BusSpec, resolve
 from .faults import Fault, check_force, load_scenario, make_fault
 
@@ -97,7 +97,7 @@ class Emulator:
         rate: float = 1000.0,
         duration: float | None = None,
         bus_timing: bool = False,
-        margin_us: float = 200.0,
+        margin_us: float | None = None,
         tx_phase_us: float | None = None,
         process: bool = False,
         interface: str | None = None,
@@ -156,7 +156,7 @@ class Emulator:
             seed=self.seed,
             faults=fault_list,
             bus_timing=bus_timing,
-            margin_us=margin_us,
+            margin_us=default_margin_us(self.rate) if margin_us is None else margin_us,
             tx_phase_us=tx_phase_us,
             bus_timeout_s=bus_timeout,
         )

@@ -54,6 +54,11 @@ RATE_RANGE_HZ = (1.0, 10_000.0)
 RING_RANGE = (1, 1 << 22)
 
 
+def default_margin_us(rate: float) -> float:
+    """The spin margin when none is given: 200 µs, at most half the tick period."""
+    return min(200.0, 0.5e6 / rate) if rate > 0 else 200.0
+
+
 def validate_config(cfg: RunConfig) -> None:
     """ValueError (one line, with the reason) for anything in ``cfg`` a run cannot honour — before the run."""
     lo, hi = RATE_RANGE_HZ
@@ -189,7 +194,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         seed=seed,
         faults=faults,
         bus_timing=args.bus_timing,
-        margin_us=args.margin_us,
+        margin_us=default_margin_us(args.rate) if args.margin_us is None else args.margin_us,
         tx_phase_us=args.tx_phase_us,
         spin=not args.no_spin,
         rt=args.rt,

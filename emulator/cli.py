@@ -90,8 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--margin-us",
         type=_nonneg_float,
-        default=200.0,
-        help="sleep until this long before a deadline, then spin (default 200 µs)",
+        default=None,
+        help="sleep until this long before a deadline, then spin (default 200 µs, at most half the period)",
     )
     r.add_argument(
         "--tx-phase-us",

@@ -211,7 +211,7 @@ class IEHAParams:
         rng=(1, 10000, "sub-steps per tick"))
     # --- sensors (sensors.py) ---------------------------------------------------------------------------
     enc_res: float = _p(1e-6, "m", _ASM, "position encoder resolution", "1 µm linear encoder",
-        rng=(1e-9, 0.001, "encoder resolution"))
+        rng=(1e-15, 0.001, "encoder resolution"))
     vel_fc: float = _p(200.0, "Hz", _ASM, "velocity filter cut-off", "tick difference, 1st order",
         rng=(0.1, 1e5, "velocity filter cut-off"))
     p_noise: float = _p(2e3, "Pa", _ASM, "pressure sensor noise std", "0.02 bar, 0.01 % of 250 bar", "nonneg",

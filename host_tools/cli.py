@@ -281,11 +281,11 @@ def info(args: argparse.Namespace, line: str) -> None:
 def _open_bus(args: argparse.Namespace, rcvbuf: int | None = None):
     try:
         spec = buses.resolve(args)
+        if spec.network_warning:  # the first line of output, even with -q
+            print(f"ieha-ctl {args.command}: {spec.network_warning}", file=sys.stderr, flush=True)
         bus = buses.open_bus(spec, rcvbuf=rcvbuf)
     except buses.BusError as e:
         raise UsageError(str(e)) from None
-    if spec.network_warning:
-        print(f"ieha-ctl {args.command}: {spec.network_warning}", file=sys.stderr, flush=True)
     info(args, f"bus: {spec.describe()} ({spec.reason})")
     return spec, bus
 
