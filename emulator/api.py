@@ -25,6 +25,7 @@ Exiting the block (also by an exception) stops the loop within ~100 ms and close
 from __future__ import annotations
 
 import json
+import operator
 import os
 import subprocess
 import sys
@@ -43,6 +44,17 @@ from .buses import BusSpec, resolve
 from .faults import Fault, check_force, load_scenario, make_fault
 
 SYNC_ID = 0x080
+
+
+def _count(v: Any, name: str) -> int:
+    """A tick count: an integer (numpy's too) >= 0, else ValueError."""
+    try:
+        n = operator.index(v)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer >= 0, got {v!r}") from None
+    if n < 0 or isinstance(v, bool):
+        raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+    return n
 
 
 class _LockedEngine:
@@ -283,8 +295,7 @@ class Emulator:
 
         Bus-free lockstep: each tick is closed by a SYNC the emulator adds itself (after ``frames``).
         """
-        if n < 0:
-            raise ValueError("n must be >= 0")
+        n = _count(n, "n")
         self._check()
         if self.spec is None:
             return self._step_local(n, frames)
@@ -346,8 +357,7 @@ class Emulator:
         """Advance (fast / bus-free) or wait (lockstep, realtime) until ``predicate(emu)`` holds after a
         tick; False if ``timeout_ticks`` ticks passed first. The predicate runs right after each tick, in
         the loop's thread, so it sees that exact tick's state."""
-        if timeout_ticks < 0:
-            raise ValueError("timeout_ticks must be >= 0")
+        timeout_ticks = _count(timeout_ticks, "timeout_ticks")
         self._check()
         self._pred_hit.clear()
         self._pred = predicate

@@ -46,5 +46,7 @@ def test_bad_values_at_the_call():
             emu.set_external_force(1, 1e30)
         with pytest.raises(FaultError, match="value"):
             emu.inject("sensor_bias", node=1, sensor="p_a", value=1e30)
+        with pytest.raises(ValueError, match="integer"):
+            emu.step(1.5)
         emu.set_external_force(1, 100.0)  # a real load is fine
         emu.step(5)
