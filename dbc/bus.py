@@ -259,7 +259,7 @@ def check_bus_kwargs(interface: str, kwargs: dict[str, Any]) -> None:
         return
     if interface not in _KNOWN_KWARGS_INTERFACES:
         return
-    known: set[str] = {"can_filters"}
+    known: dict[str, Any] = {"can_filters": None}  # name -> default (its type is the expected one)
     for klass in cls.__mro__:
         init = klass.__dict__.get("__init__")
         if init is None:
@@ -268,14 +268,24 @@ def check_bus_kwargs(interface: str, kwargs: dict[str, Any]) -> None:
             params = inspect.signature(init).parameters.values()
         except (TypeError, ValueError):
             continue
-        known |= {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-    known -= {"self", "channel", "interface", "bustype"}
-    unknown = sorted(set(kwargs) - known)
+        for p in params:
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY):
+                known.setdefault(p.name, p.default)
+    for name in ("self", "channel", "interface", "bustype"):
+        known.pop(name, None)
+    unknown = sorted(set(kwargs) - set(known))
     if unknown:
         raise BusError(
             f"--bus-kwargs {unknown[0]}: not an option of the {interface} bus "
             f"(it takes: {', '.join(sorted(known))})"
         )
+    for name, value in kwargs.items():
+        default = known[name]
+        if isinstance(default, bool) and not isinstance(value, bool):
+            raise BusError(f"--bus-kwargs {name}={value!r}: expected True or False")
+        int_wanted = isinstance(default, int) and not isinstance(default, bool)
+        if int_wanted and (isinstance(value, bool) or not isinstance(value, int)):
+            raise BusError(f"--bus-kwargs {name}={value!r}: expected an integer")
 
 
 _KNOWN_KWARGS_INTERFACES = ("virtual", "udp_multicast", "socketcan")

@@ -505,6 +505,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     trace = _load_trace(args.file)
     try:
+        cli_checks.plot_window(args.start, sorted(trace.frames, key=lambda m: m.timestamp))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    try:
         result = plot.plot_trace(
             trace, args.output, node=args.node, signals=args.signals, start=args.start, end=args.end
         )

@@ -101,6 +101,15 @@ def _plot(a: argparse.Namespace) -> None:
         raise ValueError(f"--signals {' '.join(a.signals)}: a signal is named twice")
 
 
+def plot_window(start: float | None, frames: list[Any]) -> None:
+    """A ``--start`` after the trace's end would plot nothing."""
+    if start is None or len(frames) < 2:
+        return
+    span = float(frames[-1].timestamp) - float(frames[0].timestamp)
+    if start >= span:
+        raise ValueError(f"--start {start:g} s is after the end of the trace ({span:.3g} s long)")
+
+
 def _identify(a: argparse.Namespace) -> None:
     from emulator import app
 
