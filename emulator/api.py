@@ -25,21 +25,34 @@ Exiting the block (also by an exception) stops the loop within ~100 ms and close
 from __future__ import annotations
 
 import json
+import operator
 import os
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import can
 
-from .app import Run, RunConfig, load_firmware_params, load_params
+from .app import Run, RunConfig, default_margin_us, load_firmware_params, load_params, validate_config
 from .buses import BusSpec, resolve
-from .faults import Fault, load_scenario, make_fault
+from .faults import Fault, check_force, load_scenario, make_fault
+
+
+def _count(v: Any, name: str) -> int:
+    """A tick count: an integer (numpy's too) >= 0, else ValueError."""
+    try:
+        n = operator.index(v)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer >= 0, got {v!r}") from None
+    if n < 0 or isinstance(v, bool):
+        raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+    return n
 
 
 class _LockedEngine:
@@ -76,6 +89,10 @@ class Emulator:
         rate: tick rate [Hz]. duration: stop by itself after this many seconds of device time.
         process: realtime only — run ``ieha-emu run`` in a subprocess.
         profile: ``"classic"`` or ``"canopen"`` (CiA 301 device layer, ``emulator.canopen``).
+        allow_network: accept a udp_multicast group that leaves this host (as ``--allow-network``).
+        outbox_limit: bus-free mode keeps at most this many sent frames for :meth:`received` (the oldest
+            go first, counted in ``outbox_dropped``), so a long run that only uses ``step()``'s return value
+            stays bounded in memory; 0 keeps none.
     """
 
     def __init__(
@@ -91,7 +108,7 @@ class Emulator:
         rate: float = 1000.0,
         duration: float | None = None,
         bus_timing: bool = False,
-        margin_us: float = 200.0,
+        margin_us: float | None = None,
         tx_phase_us: float | None = None,
         process: bool = False,
         interface: str | None = None,
@@ -102,12 +119,16 @@ class Emulator:
         bus_timeout: float = 10.0,
         log: Any = None,
         profile: str = "classic",
+        allow_network: bool = False,
+        outbox_limit: int = 50_000,
     ) -> None:
         if profile not in ("classic", "canopen"):
             raise ValueError(f"profile must be classic or canopen, got {profile!r}")
         self.profile = profile
         if mode not in ("realtime", "lockstep", "fast"):
             raise ValueError(f"mode must be realtime, lockstep or fast, got {mode!r}")
+        if isinstance(outbox_limit, bool) or not isinstance(outbox_limit, int) or outbox_limit < 0:
+            raise ValueError(f"outbox_limit must be an integer >= 0, got {outbox_limit!r}")
         self.mode = mode
         self.nodes = sorted(int(n) for n in nodes)
         self.rate = float(rate)
@@ -127,9 +148,12 @@ class Emulator:
         elif isinstance(bus, BusSpec):
             spec = bus
         elif isinstance(bus, dict):
-            spec = resolve(**{**bus, "bitrate": bitrate, "fd": fd, "kwargs": dict(bus_kwargs or {})})
+            spec = resolve(
+                **{**bus, "bitrate": bitrate, "fd": fd, "kwargs": dict(bus_kwargs or {})},
+                allow_network=allow_network,
+            )
         elif bus == "default":
-            spec = resolve(bitrate=bitrate, fd=fd, kwargs=dict(bus_kwargs or {}))
+            spec = resolve(bitrate=bitrate, fd=fd, kwargs=dict(bus_kwargs or {}), allow_network=allow_network)
         else:
             raise ValueError(f"bus must be 'default', None, a BusSpec or a dict, got {bus!r}")
         self.spec = spec
@@ -147,11 +171,12 @@ class Emulator:
             seed=self.seed,
             faults=fault_list,
             bus_timing=bus_timing,
-            margin_us=margin_us,
+            margin_us=default_margin_us(self.rate) if margin_us is None else margin_us,
             tx_phase_us=tx_phase_us,
             bus_timeout_s=bus_timeout,
             profile=profile,
         )
+        validate_config(self.cfg)  # everything a run cannot honour fails here, not in start()
         self._params_arg, self._fw_arg, self._faults_arg = params, firmware_params, faults
         self._lock = threading.Lock()
         self._tick_cv = threading.Condition()
@@ -160,7 +185,8 @@ class Emulator:
         self._proc: subprocess.Popen | None = None
         self._error: BaseException | None = None
         self._inbox: list[can.Message] = []
-        self._outbox: list[can.Message] = []
+        self._outbox: deque[can.Message] = deque(maxlen=outbox_limit)
+        self.outbox_dropped = 0  # sent frames pushed out of the bounded outbox before received() took them
         self._pred: Callable[[Emulator], bool] | None = None
         self._pred_hit = threading.Event()
         self._metrics_file: str | None = None
@@ -263,8 +289,10 @@ class Emulator:
         self._inbox.extend(frames)
 
     def received(self) -> list[can.Message]:
-        """Bus-free mode: the frames the devices sent since the last call."""
-        out, self._outbox = self._outbox, []
+        """Bus-free mode: the frames the devices sent since the last call (at most ``outbox_limit``, the
+        newest; ``outbox_dropped`` counts the older ones it lost)."""
+        out = list(self._outbox)
+        self._outbox.clear()
         return out
 
     def step(
@@ -275,8 +303,7 @@ class Emulator:
 
         Bus-free lockstep: each tick is closed by a SYNC the emulator adds itself (after ``frames``).
         """
-        if n < 0:
-            raise ValueError("n must be >= 0")
+        n = _count(n, "n")
         self._check()
         if self.spec is None:
             return self._step_local(n, frames)
@@ -300,7 +327,11 @@ class Emulator:
             if self._pred is not None and self._pred(self):
                 self._pred_hit.set()
                 break
-        self._outbox.extend(out)
+        box = self._outbox
+        over = len(box) + len(out) - (box.maxlen or 0)
+        if over > 0:
+            self.outbox_dropped += over
+        box.extend(out)
         return out
 
     def _step_fast(self, n: int) -> list[can.Message]:
@@ -334,8 +365,7 @@ class Emulator:
         """Advance (fast / bus-free) or wait (lockstep, realtime) until ``predicate(emu)`` holds after a
         tick; False if ``timeout_ticks`` ticks passed first. The predicate runs right after each tick, in
         the loop's thread, so it sees that exact tick's state."""
-        if timeout_ticks < 0:
-            raise ValueError("timeout_ticks must be >= 0")
+        timeout_ticks = _count(timeout_ticks, "timeout_ticks")
         self._check()
         self._pred_hit.clear()
         self._pred = predicate
@@ -407,6 +437,7 @@ class Emulator:
     def set_external_force(self, node: int, newtons: float) -> None:
         """External load force F_c [N] on ``node`` from the next tick (persists until changed)."""
         self._need_engine("set_external_force()")
+        check_force(newtons, "set_external_force")
         with self._lock:
             self.engine.set_external_force(node, newtons)
 
@@ -416,6 +447,8 @@ class Emulator:
         self._need_engine("counters")
         with self._lock:
             out = dict(self.engine.counters)
+        if self.spec is None:
+            out["api.outbox_dropped"] = self.outbox_dropped
         if self.run is not None:
             out.update(
                 {
@@ -476,6 +509,8 @@ class Emulator:
             args += ["--fd", "--data-bitrate", str(spec.data_bitrate)]
         if self.profile != "classic":
             args += ["--profile", self.profile]
+        if spec.network_warning:
+            args.append("--allow-network")
         if spec.kwargs:
             args += ["--bus-kwargs", *(f"{k}={v}" for k, v in spec.kwargs.items())]
         if self.cfg.duration_s:

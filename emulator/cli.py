@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--margin-us",
         type=_nonneg_float,
-        default=200.0,
-        help="sleep until this long before a deadline, then spin (default 200 µs)",
+        default=None,
+        help="sleep until this long before a deadline, then spin (default 200 µs, at most half the period)",
     )
     r.add_argument(
         "--tx-phase-us",
@@ -181,10 +181,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         return cmd_run_workers(args)
 
     try:
+        if args.metrics:
+            cli_types.check_output(args.metrics, (".json",), "--metrics")
+        if args.csv:
+            cli_types.check_output(args.csv, (".csv",), "--csv")
         run = build_run(args)
     except (ValueError, OSError, BusError) as e:
         raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     log = sys.stderr
+    for line in run.network_warnings():
+        print(line, file=log, flush=True)
     if not args.quiet:
         for line in run.banner():
             print(line, file=log, flush=True)
