@@ -19,6 +19,7 @@ from typing import Any
 from dbc import cli_types
 
 from . import buses
+from .study import cli as study_cli  # ieha-ctl study: its parser and command are in host_tools/study/cli.py
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -228,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--max-nfev", type=_pos_int, default=40, help="max least-squares iterations (40)")
     i.add_argument("--out", metavar="FILE.toml", help="write the fitted parameter set")
     _common(i)
+    study_cli.add_subparser(sub, _common)
     return p
 
 
@@ -572,6 +574,7 @@ COMMANDS = {
     "plot": cmd_plot,
     "identify": cmd_identify,
 }
+COMMANDS["study"] = study_cli.cmd_study
 
 
 def main(argv: Sequence[str] | None = None) -> int:
