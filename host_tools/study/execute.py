@@ -181,7 +181,7 @@ def _execute(
     futures = client.map(sim.run_one, list(specs.values()), key=list(specs), pure=False)
     bar = _bar(total, resumed, name) if progress else None
     rows: dict[str, dict[str, Any]] = {}
-    journal = (outdir / JOURNAL).open("a", encoding="utf-8") if outdir is not None else None
+    journal = _open_journal(outdir) if outdir is not None else None
     try:
         for fut in as_completed(futures):
             spec = specs[fut.key]
@@ -208,6 +208,16 @@ def _execute(
         if bar is not None:
             bar.close()
     return rows
+
+
+def _open_journal(outdir: Path):
+    """Append to the journal; a line an interruption cut short is ended first, so the next row is whole."""
+    path = outdir / JOURNAL
+    cut = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+    f = path.open("a", encoding="utf-8")
+    if cut:
+        f.write("\n")
+    return f
 
 
 def run_serial(runs: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -440,16 +440,14 @@ class _Parser:
         from firmware_model.params import IEHAParams, ParamError
 
         def fail(key: str, e: Exception) -> StudyError:
-            swept = [a.key for a in axes if a.key.split(".")[0] == key.split(".")[0]]
-            at = f" at {where}" if swept else ""
-            return self.err(key, f"{e}{at}")
+            return self.err(key, f"{e}" + (f" (at {where})" if axes else ""))
 
         rate = spec["rate_hz"]
         for i, f in enumerate(spec["faults"]):
             try:
                 make_fault(f, rate, where=f"{f['type']}")
             except FaultError as e:
-                raise fail(f"fault[{i}]", e) from None
+                raise fail(f"fault[{i}] ({f['type']})", e) from None
         try:
             IEHAParams().replace(**spec["plant"])
         except (ParamError, TypeError) as e:
