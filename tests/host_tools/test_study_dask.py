@@ -59,7 +59,7 @@ def study_file(tmp_path_factory) -> Path:
 def local_run(study_file, tmp_path_factory):
     """The study once on a local cluster of 2 worker processes, through the CLI."""
     out = tmp_path_factory.mktemp("local")
-    rc = main(["study", str(study_file), "--out", str(out), "--workers", "2", "--no-progress", "-q", "--json"])
+    rc = main(["study", str(study_file), "--out", str(out), "--workers", "2", "--no-progress", "-q"])
     return rc, out
 
 
@@ -79,7 +79,7 @@ def test_local_cluster_writes_table_and_plots_and_a_serial_loop_agrees(local_run
 
 
 def test_rerun_resumes_everything_and_the_table_is_identical(local_run, study_file, capsys):
-    rc, out = local_run
+    _, out = local_run
     before = table_without_run_time(out / "results.csv")
     capsys.readouterr()
     assert main(["study", str(study_file), "--out", str(out), "--no-progress", "-q", "--json"]) == 0
@@ -140,9 +140,9 @@ def dask_cluster(tmp_path):
             time.sleep(0.2)
         address = json.loads(sched_file.read_text())["address"]
         for _ in range(2):
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                 "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard", "--no-nanny"], **common))  # fmt: skip
+            worker = [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                      "--host", "127.0.0.1", "--no-dashboard", "--no-nanny"]  # fmt: skip
+            procs.append(subprocess.Popen(worker, **common))
         from distributed import Client
 
         with Client(address, timeout=f"{START_S}s") as c:

@@ -24,12 +24,12 @@ def test_example_study_parses_into_point_times_seed_runs():
     s = load(EXAMPLE)
     runs = s.runs()
     assert s.axis_keys == ["jitter.std_us"]
-    assert len(runs) == len(s.axes[0].values) * len(s.seeds) == 36
+    assert len(runs) == len(s.axes[0].values) * len(s.seeds) == 40
     assert len({r["run_id"] for r in runs}) == len(runs)
-    r = runs[7]  # point 1, seed 1
-    assert (r["point"], r["seed"], r["axes"]) == (1, 1, {"jitter.std_us": 250.0})
+    r = runs[6]  # point 1, seed 1
+    assert (r["point"], r["seed"], r["axes"]) == (1, 1, {"jitter.std_us": 500.0})
     (fault,) = r["faults"]
-    assert fault == {"type": "tx_jitter", "distribution": "normal", "mean_us": 0, "std_us": 250.0}
+    assert fault == {"type": "tx_jitter", "distribution": "normal", "mean_us": 0, "std_us": 500.0}
     assert r["controller"]["timing"]["latency_us"] == 50
     assert r["controller"]["timing"]["rate_hz"] == 1000.0  # the device rate by default
 

@@ -1,0 +1,127 @@
+"""Throughput of ``ieha-ctl study``: the run function in a plain loop, Dask on 1 worker, Dask on all cores.
+
+    .venv/bin/python benchmarks/study.py [--json] [--runs-per-point 10] [--duration 2] [--rounds 1]
+
+The study: 4 tx_jitter std values × 10 seeds × 2 s of simulated time = 40 runs. All three ways run in one
+invocation, side by side (the machine is shared and noisy; ``--rounds N`` repeats the three in turn and
+reports the medians), and must give the same table (``tables_identical``). Clusters are started and their
+workers warmed (codec loaded, kernels compiled) before the clock starts; their start-up is printed apart.
+
+* ``speedup_local_cluster`` = runs/s on the local cluster (one worker process per core) ÷ runs/s on a
+  1-worker local cluster;
+* ``dask_overhead_pct`` = (wall time on 1 Dask worker − wall time of the plain loop) ÷ the loop's, in %:
+  what the Dask path costs per run over calling the run function in a loop.
+
+The load average (``os.getloadavg``) before and after is printed with the figures: on a shared machine
+other processes take cores from the cluster, and the speedup says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+from host_tools.study import execute
+from host_tools.study.spec import from_dict
+
+
+def study(per_point: int, duration: float):
+    return from_dict({
+        "name": "benchmark",
+        "duration_s": duration,
+        "trajectory": "sine:0.003:0.5",
+        "seeds": per_point,
+        "axis": [{"key": "tx_jitter.std_us", "values": [0.0, 500.0, 1000.0, 2000.0]}],
+    })  # fmt: skip
+
+
+def timed_cluster(s, workers: int) -> tuple[float, float, object]:
+    """(start-up s, wall s of the runs, table) on a fresh local cluster of ``workers`` processes."""
+    t0 = time.perf_counter()
+    with execute.local_client(workers) as client:
+        client.wait_for_workers(workers)
+        client.register_plugin(execute.WarmWorker())  # every worker warm before the clock starts
+        client.run(lambda: None)
+        start = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        df = execute.run(s, client=client)
+        wall = time.perf_counter() - t1
+    return start, wall, df
+
+
+def _run_s(tables) -> list[float]:
+    return [float(x) for t in tables for x in t["run_time_s"]]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--runs-per-point", type=int, default=10, help="seeds per jitter value (default 10)")
+    ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds per run (default 2)")
+    ap.add_argument("--rounds", type=int, default=1, help="repeat the three ways in turn (default 1)")
+    ap.add_argument("--workers", type=int, default=execute.cores(), help="cluster size (default: cores)")
+    a = ap.parse_args()
+    s = study(a.runs_per_point, a.duration)
+    n = len(s.runs())
+    load0 = os.getloadavg()
+    loop_s, one_s, all_s, starts1, startsN = [], [], [], [], []
+    tables = []
+    for _ in range(a.rounds):
+        execute.run_serial(s.runs()[:1])  # warm this process too
+        t0 = time.perf_counter()
+        rows = execute.run_serial(s.runs())
+        loop_s.append(time.perf_counter() - t0)
+        tables.append(execute.table(s, {r["run_id"]: r for r in rows}))
+        st, w, df = timed_cluster(s, 1)
+        starts1.append(st)
+        one_s.append(w)
+        tables.append(df)
+        st, w, df = timed_cluster(s, a.workers)
+        startsN.append(st)
+        all_s.append(w)
+        tables.append(df)
+    load1 = os.getloadavg()
+    cols = [c for c in tables[0].columns if c != "run_time_s"]
+    identical = all(t[cols].equals(tables[0][cols]) for t in tables)
+    loop, one, alln = (statistics.median(x) for x in (loop_s, one_s, all_s))
+    r = {
+        "runs": n,
+        "simulated_s_per_run": a.duration,
+        "workers": a.workers,
+        "rounds": a.rounds,
+        "runs_per_s_loop": n / loop,
+        "runs_per_s_1_worker": n / one,
+        "runs_per_s_local_cluster": n / alln,
+        "speedup_local_cluster": one / alln,
+        "dask_overhead_pct": (one - loop) / loop * 100.0,
+        "cluster_start_s_1_worker": statistics.median(starts1),
+        "cluster_start_s_local_cluster": statistics.median(startsN),
+        "run_s_loop": statistics.median(_run_s(tables[0::3])),
+        "run_s_1_worker": statistics.median(_run_s(tables[1::3])),
+        "run_s_local_cluster": statistics.median(_run_s(tables[2::3])),
+        "tables_identical": identical,
+        "loadavg_before": load0,
+        "loadavg_after": load1,
+    }
+    if a.json:
+        print(json.dumps(r))
+        return
+    print(f"{n} runs of {a.duration:g} s simulated ({a.rounds} round(s), medians); load average "
+          f"{load0[0]:.2f} before, {load1[0]:.2f} after")  # fmt: skip
+    print(f"  plain loop          {r['runs_per_s_loop']:6.2f} runs/s")
+    print(f"  Dask, 1 worker      {r['runs_per_s_1_worker']:6.2f} runs/s   overhead vs loop "
+          f"{r['dask_overhead_pct']:+.1f} %   (cluster start {r['cluster_start_s_1_worker']:.1f} s)")
+    print(f"  Dask, {a.workers} workers     {r['runs_per_s_local_cluster']:6.2f} runs/s   speedup vs 1 "
+          f"worker {r['speedup_local_cluster']:.2f}x   (cluster start "
+          f"{r['cluster_start_s_local_cluster']:.1f} s)")
+    print(f"  median wall time of one run: loop {r['run_s_loop'] * 1e3:.0f} ms, 1 worker "
+          f"{r['run_s_1_worker'] * 1e3:.0f} ms, {a.workers} workers {r['run_s_local_cluster'] * 1e3:.0f} ms "
+          "(longer on the cluster = fewer free cores)")
+    print(f"  tables identical (except run time): {identical}")
+
+
+if __name__ == "__main__":
+    main()
