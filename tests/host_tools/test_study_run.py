@@ -159,3 +159,15 @@ def test_resume_runs_only_what_is_missing_and_gives_the_same_table(tmp_path):
     pd.testing.assert_frame_equal(df_full[cols], df_part[cols])
     pd.testing.assert_frame_equal(df_full[cols], again[cols])
     assert json.loads(lines[0])["run_id"] in set(df_full["run_id"])
+
+
+def test_parquet_next_to_the_csv_when_pyarrow_is_installed(tmp_path):
+    pytest.importorskip("pyarrow")
+    s = from_dict({**SINE, "duration_s": 0.2, "axis": [{"key": "tx_jitter.std_us", "values": [0.0, 900.0]}]})
+    rows = execute.run_serial(s.runs())
+    df = execute.table(s, {r["run_id"]: r for r in rows})
+    paths = execute.write_table(df, tmp_path)
+    assert [p.name for p in paths] == ["results.csv", "results.parquet"]
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "results.parquet"), df)
+    back = pd.read_csv(tmp_path / "results.csv", keep_default_na=False, na_values=[""])
+    assert back["rms_error_m"].tolist() == df["rms_error_m"].tolist()  # CSV floats round-trip exactly
