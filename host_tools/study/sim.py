@@ -232,10 +232,6 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
 
 def simulate(spec: dict[str, Any]) -> dict[str, Any]:
     """The closed loop of one run (module docstring); returns the metrics."""
-    from emulator.pytest_plugin import IEHAClient
-
-    from ..trajectories import Step, parse
-
     nodes = [int(n) for n in spec["nodes"]]
     rate = float(spec["rate_hz"])
     T = round(1e9 / rate)
@@ -243,6 +239,18 @@ def simulate(spec: dict[str, Any]) -> dict[str, Any]:
     P = max(1, round(spec["preamble_s"] * rate))  # boot + enable, before the window (no study faults yet)
     n_win = max(1, round(duration * rate))
     emu = _emulator(spec, P)
+    try:
+        return _loop(spec, emu, nodes, rate, T, duration, P, n_win)
+    finally:
+        emu.stop()
+
+
+def _loop(spec: dict[str, Any], emu: Any, nodes: list[int], rate: float, T: int, duration: float, P: int,
+          n_win: int) -> dict[str, Any]:  # fmt: skip
+    from emulator.pytest_plugin import IEHAClient
+
+    from ..trajectories import Step, parse
+
     eng = emu.engine
     bus = SimBus()
     client = IEHAClient(bus, nodes, mode="lockstep", fd=False, e2e_max_delta=3)
@@ -343,7 +351,6 @@ def simulate(spec: dict[str, Any]) -> dict[str, Any]:
     dev_rej = sum(v for key, v in c.items() if key.startswith("rx.rejected."))
     states = [emu.state(n) for n in nodes]
     worst = max(states, key=lambda s: (int(s["state"]) == 3, int(s["fault"])))
-    emu.stop()
     return {
         "rms_error_m": float(np.sqrt(np.mean(err**2, axis=0)).max()),
         "max_error_m": float(abs_e.max()),

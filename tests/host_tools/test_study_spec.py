@@ -150,6 +150,10 @@ def test_python_controller_factory_is_checked_with_the_study_params(tmp_path):
     s = load(ok)
     assert s.runs()[0]["controller"]["params"] == {"kp": 3.0}
     assert s.runs()[0]["sys_path"] == [str(tmp_path.resolve())]
+    # an edited controller is another run: resume must not reuse the old rows
+    with open(tmp_path / "ctl_p.py", "a") as f:
+        f.write("# tuned\n")
+    assert load(ok).runs()[0]["run_id"] != s.runs()[0]["run_id"]
     bad = write(tmp_path, '[controller]\ntype = "python"\ncallable = "ctl_p:make"\nparams = {kq = 3.0}\n',
                 "bad.toml")  # fmt: skip
     with pytest.raises(StudyError, match=r"controller.params: ctl_p:make\(nodes, dt, \*\*params\) failed"):
