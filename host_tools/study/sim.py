@@ -134,12 +134,31 @@ def import_callable(target: str, sys_path: list[str] | None = None) -> Callable[
     return obj
 
 
+def source_hash(obj: Any) -> str:
+    """SHA-256 of the file that defines ``obj`` ("" if it has none, e.g. a builtin)."""
+    import hashlib
+    import inspect
+
+    try:
+        path = inspect.getsourcefile(obj)
+    except TypeError:
+        return ""
+    if not path:
+        return ""
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
 def make_controller(spec: dict[str, Any], nodes: list[int], dt: float) -> Callable[..., Any]:
     """The step function of one run: the built-in PID, or the user's factory ``f(nodes, dt, **params)``."""
     c = spec["controller"]
     if c["type"] == "pid":
         return PIDController(nodes, dt, **c["params"])
     factory = import_callable(c["callable"], spec.get("sys_path"))
+    if c.get("source_sha256") and source_hash(factory) != c["source_sha256"]:
+        # a long-lived worker imported an older version of the module: this run is for the edited one
+        importlib.reload(sys.modules[factory.__module__])
+        factory = import_callable(c["callable"], spec.get("sys_path"))
     step = factory(list(nodes), dt, **c["params"])
     if not callable(step):
         raise TypeError(f"{c['callable']} returned {type(step).__name__}, not a step(client, t, ref)")

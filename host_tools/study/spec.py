@@ -416,14 +416,14 @@ class _Parser:
             self.check_spec(spec, where, study.axes)
         c = base["controller"]
         if c["type"] == "python":
-            from .sim import import_callable
+            from .sim import import_callable, source_hash
 
             try:
                 factory = import_callable(c["callable"], base.get("sys_path"))
             except Exception as e:
                 raise self.err("controller.callable", f"cannot import {c['callable']!r}: "
                                f"{type(e).__name__}: {e}") from None  # fmt: skip
-            c["source_sha256"] = _source_hash(factory)  # an edited controller is a new run (resume)
+            c["source_sha256"] = source_hash(factory)  # an edited controller is a new run (resume)
             spec = apply_point(base, points[0], study.seeds[0])
             dt = 1.0 / spec["controller"]["timing"]["rate_hz"]
             try:
@@ -479,13 +479,3 @@ class _Parser:
         if t["phase_us"] * 1e-6 >= 1.0 / t["rate_hz"]:
             raise fail("controller.phase_us", ValueError("must be less than the controller's period"))
 
-
-def _source_hash(obj: Any) -> str:
-    """SHA-256 of the file that defines ``obj`` ("" if it has none, e.g. a builtin)."""
-    import inspect
-
-    try:
-        path = inspect.getsourcefile(obj)
-    except TypeError:
-        return ""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else ""
