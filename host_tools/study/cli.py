@@ -14,6 +14,9 @@ from typing import Any
 
 
 def add_subparser(sub: Any, common: Callable[[argparse.ArgumentParser], None]) -> argparse.ArgumentParser:
+    """Add ``study`` to ``ieha-ctl``'s subcommands (``common``: its --json/--progress/-q options)."""
+    if isinstance(sub.metavar, str) and sub.metavar.endswith("}") and "study" not in sub.metavar:
+        sub.metavar = sub.metavar[:-1] + ",study}"  # the usage line lists the commands by name
     s = sub.add_parser(
         "study",
         help="timing-jitter study: sweep faults, timing, gains, plant; table, plots, the cliff",
