@@ -12,8 +12,9 @@ workers warmed (codec loaded, kernels compiled) before the clock starts; their s
 * ``dask_overhead_pct`` = (wall time on 1 Dask worker − wall time of the plain loop) ÷ the loop's, in %:
   what the Dask path costs per run over calling the run function in a loop.
 
-The load average (``os.getloadavg``) before and after is printed with the figures: on a shared machine
-other processes take cores from the cluster, and the speedup says so.
+The load average (``os.getloadavg``) before and after is printed with the figures, and the CPU the
+workers actually got (their CPU seconds over the wall seconds, ``cores_used_*``): on a shared machine
+other processes take cores from the cluster, and the speedup can be no better than that ratio allows.
 """
 
 from __future__ import annotations
@@ -38,18 +39,27 @@ def study(per_point: int, duration: float):
     })  # fmt: skip
 
 
-def timed_cluster(s, workers: int) -> tuple[float, float, object]:
-    """(start-up s, wall s of the runs, table) on a fresh local cluster of ``workers`` processes."""
+def _cpu_s() -> float:
+    """CPU seconds this process has used (user + system)."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+def timed_cluster(s, workers: int) -> tuple[float, float, float, object]:
+    """(start-up s, wall s of the runs, worker CPU s during them, table) on a fresh local cluster."""
     t0 = time.perf_counter()
     with execute.local_client(workers) as client:
         client.wait_for_workers(workers)
         client.register_plugin(execute.WarmWorker())  # every worker warm before the clock starts
-        client.run(lambda: None)
+        cpu0 = client.run(_cpu_s)
         start = time.perf_counter() - t0
         t1 = time.perf_counter()
         df = execute.run(s, client=client)
         wall = time.perf_counter() - t1
-    return start, wall, df
+        cpu1 = client.run(_cpu_s)
+    return start, wall, sum(cpu1[w] - cpu0[w] for w in cpu1), df
 
 
 def _run_s(tables) -> list[float]:
@@ -67,7 +77,7 @@ def main() -> None:
     s = study(a.runs_per_point, a.duration)
     n = len(s.runs())
     load0 = os.getloadavg()
-    loop_s, one_s, all_s, starts1, startsN = [], [], [], [], []
+    loop_s, one_s, all_s, starts1, startsN, cores1, coresN = [], [], [], [], [], [], []
     tables = []
     for _ in range(a.rounds):
         execute.run_serial(s.runs()[:1])  # warm this process too
@@ -75,13 +85,15 @@ def main() -> None:
         rows = execute.run_serial(s.runs())
         loop_s.append(time.perf_counter() - t0)
         tables.append(execute.table(s, {r["run_id"]: r for r in rows}))
-        st, w, df = timed_cluster(s, 1)
+        st, w, cpu, df = timed_cluster(s, 1)
         starts1.append(st)
         one_s.append(w)
+        cores1.append(cpu / w)
         tables.append(df)
-        st, w, df = timed_cluster(s, a.workers)
+        st, w, cpu, df = timed_cluster(s, a.workers)
         startsN.append(st)
         all_s.append(w)
+        coresN.append(cpu / w)
         tables.append(df)
     load1 = os.getloadavg()
     cols = [c for c in tables[0].columns if c != "run_time_s"]
@@ -102,6 +114,8 @@ def main() -> None:
         "run_s_loop": statistics.median(_run_s(tables[0::3])),
         "run_s_1_worker": statistics.median(_run_s(tables[1::3])),
         "run_s_local_cluster": statistics.median(_run_s(tables[2::3])),
+        "cores_used_1_worker": statistics.median(cores1),
+        "cores_used_local_cluster": statistics.median(coresN),
         "tables_identical": identical,
         "loadavg_before": load0,
         "loadavg_after": load1,
@@ -120,6 +134,9 @@ def main() -> None:
     print(f"  median wall time of one run: loop {r['run_s_loop'] * 1e3:.0f} ms, 1 worker "
           f"{r['run_s_1_worker'] * 1e3:.0f} ms, {a.workers} workers {r['run_s_local_cluster'] * 1e3:.0f} ms "
           "(longer on the cluster = fewer free cores)")
+    print(f"  CPU the workers got: {r['cores_used_1_worker']:.2f} cores (1 worker), "
+          f"{r['cores_used_local_cluster']:.2f} cores ({a.workers} workers) of {a.workers} "
+          "(worker CPU seconds / wall seconds: what other processes left them)")
     print(f"  tables identical (except run time): {identical}")
 
 
