@@ -259,13 +259,15 @@ def simulate(spec: dict[str, Any]) -> dict[str, Any]:
     n_win = max(1, round(duration * rate))
     emu = _emulator(spec, P)
     try:
-        return _loop(spec, emu, nodes, rate, T, duration, P, n_win)
+        return _loop(spec, emu, nodes, T, duration, P, n_win)
     finally:
         emu.stop()
 
 
-def _loop(spec: dict[str, Any], emu: Any, nodes: list[int], rate: float, T: int, duration: float, P: int,
-          n_win: int) -> dict[str, Any]:  # fmt: skip
+def _loop(
+    spec: dict[str, Any], emu: Any, nodes: list[int], T: int, duration: float, P: int, n_win: int
+) -> dict[str, Any]:
+    """Device ticks and controller activations in time order (module docstring); the metrics."""
     from emulator.pytest_plugin import IEHAClient
 
     from ..trajectories import Step, parse
