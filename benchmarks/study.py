@@ -10,7 +10,10 @@ workers warmed (codec loaded, kernels compiled) before the clock starts; their s
 * ``speedup_local_cluster`` = runs/s on the local cluster (one worker process per core) ÷ runs/s on a
   1-worker local cluster;
 * ``dask_overhead_pct`` = (wall time on 1 Dask worker − wall time of the plain loop) ÷ the loop's, in %:
-  what the Dask path costs per run over calling the run function in a loop.
+  what the Dask path costs per run over calling the run function in a loop;
+* ``dask_cpu_overhead_pct``: the same in CPU seconds (the worker's, plus this process's, where the scheduler
+  and the client run; the nanny is not counted) — what the wall-time figure is on an idle machine, since
+  CPU time does not grow when other processes take the cores.
 
 The load average (``os.getloadavg``) before and after is printed with the figures, and the CPU the
 workers actually got (their CPU seconds over the wall seconds, ``cores_used_*``): on a shared machine
@@ -47,19 +50,22 @@ def _cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def timed_cluster(s, workers: int) -> tuple[float, float, float, object]:
-    """(start-up s, wall s of the runs, worker CPU s during them, table) on a fresh local cluster."""
+def timed_cluster(s, workers: int) -> tuple[float, float, float, float, object]:
+    """(start-up s, wall s of the runs, worker CPU s and this process's CPU s during them, table) on a
+    fresh local cluster."""
     t0 = time.perf_counter()
     with execute.local_client(workers) as client:
         client.wait_for_workers(workers)
         client.register_plugin(execute.WarmWorker())  # every worker warm before the clock starts
         cpu0 = client.run(_cpu_s)
+        own0 = _cpu_s()
         start = time.perf_counter() - t0
         t1 = time.perf_counter()
         df = execute.run(s, client=client)
         wall = time.perf_counter() - t1
+        own = _cpu_s() - own0  # the scheduler and the client live in this process
         cpu1 = client.run(_cpu_s)
-    return start, wall, sum(cpu1[w] - cpu0[w] for w in cpu1), df
+    return start, wall, sum(cpu1[w] - cpu0[w] for w in cpu1), own, df
 
 
 def _run_s(tables) -> list[float]:
@@ -78,19 +84,22 @@ def main() -> None:
     n = len(s.runs())
     load0 = os.getloadavg()
     loop_s, one_s, all_s, starts1, startsN, cores1, coresN = [], [], [], [], [], [], []
+    loop_cpu, one_cpu = [], []
     tables = []
     for _ in range(a.rounds):
         execute.run_serial(s.runs()[:1])  # warm this process too
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         rows = execute.run_serial(s.runs())
         loop_s.append(time.perf_counter() - t0)
+        loop_cpu.append(_cpu_s() - c0)
         tables.append(execute.table(s, {r["run_id"]: r for r in rows}))
-        st, w, cpu, df = timed_cluster(s, 1)
+        st, w, cpu, own, df = timed_cluster(s, 1)
         starts1.append(st)
         one_s.append(w)
         cores1.append(cpu / w)
+        one_cpu.append(cpu + own)
         tables.append(df)
-        st, w, cpu, df = timed_cluster(s, a.workers)
+        st, w, cpu, _, df = timed_cluster(s, a.workers)
         startsN.append(st)
         all_s.append(w)
         coresN.append(cpu / w)
@@ -114,6 +123,9 @@ def main() -> None:
         "run_s_loop": statistics.median(_run_s(tables[0::3])),
         "run_s_1_worker": statistics.median(_run_s(tables[1::3])),
         "run_s_local_cluster": statistics.median(_run_s(tables[2::3])),
+        "cpu_s_per_run_loop": statistics.median(loop_cpu) / n,
+        "cpu_s_per_run_1_worker": statistics.median(one_cpu) / n,
+        "dask_cpu_overhead_pct": (statistics.median(one_cpu) / statistics.median(loop_cpu) - 1) * 100.0,
         "cores_used_1_worker": statistics.median(cores1),
         "cores_used_local_cluster": statistics.median(coresN),
         "tables_identical": identical,
@@ -137,6 +149,9 @@ def main() -> None:
     print(f"  CPU the workers got: {r['cores_used_1_worker']:.2f} cores (1 worker), "
           f"{r['cores_used_local_cluster']:.2f} cores ({a.workers} workers) of {a.workers} "
           "(worker CPU seconds / wall seconds: what other processes left them)")
+    print(f"  CPU per run: loop {r['cpu_s_per_run_loop'] * 1e3:.0f} ms, Dask 1 worker (worker + scheduler "
+          f"and client) {r['cpu_s_per_run_1_worker'] * 1e3:.0f} ms: overhead "
+          f"{r['dask_cpu_overhead_pct']:+.1f} %")
     print(f"  tables identical (except run time): {identical}")
 
 
