@@ -19,6 +19,7 @@ from typing import Any
 from dbc import cli_types
 
 from . import buses
+from .identify import command as identify_command
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -213,21 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--end", type=_pos_float, help="end of the window [s from trace start]")
     _common(pl)
 
-    i = sub.add_parser("identify", help="fit model parameters to a recorded trace (least squares)")
-    i.add_argument("file", metavar="FILE")
-    i.add_argument("--node", type=_pos_int, help="node to fit (default: the lowest with commands)")
-    i.add_argument(
-        "--params",
-        default="beta,C_in,F_c,C_d",
-        metavar="NAMES",
-        help="comma-separated IEHAParams names to fit (default beta,C_in,F_c,C_d)",
-    )
-    i.add_argument("--start", metavar="FILE.toml", help="starting/fixed parameters (default Appendix I)")
-    i.add_argument("--seed", type=_nonneg_int, default=0, help="sensor-noise seed of the model runs")
-    i.add_argument("--max-ticks", type=_pos_int, help="fit only the first N ticks")
-    i.add_argument("--max-nfev", type=_pos_int, default=40, help="max least-squares iterations (40)")
-    i.add_argument("--out", metavar="FILE.toml", help="write the fitted parameter set")
-    _common(i)
+    identify_command.add_parser(sub, _common)
     return p
 
 
@@ -541,26 +528,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from . import identify
-
-    trace = _load_trace(args.file)
-    names = [n.strip() for n in args.params.split(",") if n.strip()]
-    try:
-        result = identify.identify(
-            trace,
-            node=args.node,
-            names=names,
-            start=args.start,
-            seed=args.seed,
-            max_ticks=args.max_ticks,
-            max_nfev=args.max_nfev,
-            out=args.out,
-            progress=_progress_default() if args.progress is None else args.progress,
-        )
-    except identify.IdentifyInputError as e:
-        raise UsageError(str(e)) from None
-    emit(args, result, identify.format_result(result))
-    return EXIT_OK if result["success"] else EXIT_FAIL
+    return identify_command.run(args)
 
 
 COMMANDS = {

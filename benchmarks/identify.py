@@ -1,0 +1,123 @@
+"""Identification you can trust, measured: recover random plants, refuse what a trace cannot tell, cover.
+
+20 plants (seeded) with β, C_in, F_c, C_d drawn log-uniformly in [0.5×, 2×] of the model's defaults (F_s
+follows F_c). Excitation: ``ieha-ctl identify --design`` for those four on the default parameters (2 s,
+design seed 0), written once and played on every plant in lock-step exactly as ``track --sync`` plays it
+(``host_tools.identify.design.closed_loop``), with sensor-noise seed 1000 + plant. Each trace is fitted
+(a) with the trace's noise seed and (b) with a different seed (as on hardware, where the noise is unknown).
+
+Figures: worst |error| over (a)'s identified parameters (target ≤ 5 %); the fraction of (b)'s 95 % intervals
+that hold the truth (target ≥ 90 %); parameters reported identified with an error that their own interval
+(a: > 5 %, b: outside 3× the 95 % half-width) does not explain ("false identifications", target 0); how often
+each parameter was refused; the median fit wall time (target ≤ 60 s for a 2 s trace).
+
+    python benchmarks/identify.py [--plants 20] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+NAMES = ["beta", "C_in", "F_c", "C_d"]
+
+
+def plant(base, rng):
+    f = {n: float(np.exp(rng.uniform(math.log(0.5), math.log(2.0)))) for n in NAMES}
+    kw = {n: getattr(base, n) * f[n] for n in NAMES}
+    kw["F_s"] = base.F_s * f["F_c"]
+    return base.replace(**kw), f
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plants", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--candidates", type=int, default=12)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    from firmware_model.params import IEHAParams
+    from host_tools.identify import core, design
+
+    base = IEHAParams()
+    t0 = time.perf_counter()
+    d = design.design(NAMES, base, duration=2.0, candidates=a.candidates, seed=0)
+    traj = design.tabulate(d["position"])
+    design_s = time.perf_counter() - t0
+    rng = np.random.default_rng(a.seed)
+    rows = []
+    for k in range(a.plants):
+        truth, f = plant(base, rng)
+        tr = design.closed_loop(traj, truth, seed=1000 + k, duration=2.0).trace(f"plant{k}")
+        row = {"plant": k, "factors": f}
+        for case, seed in (("a", 1000 + k), ("b", 5000 + k)):
+            r = core.identify(tr, names=NAMES, base=base, seed=seed)
+            per = {}
+            for n in NAMES:
+                p = r["parameters"][n]
+                tv = float(getattr(truth, n))
+                if p["identifiable"]:
+                    lo, hi = p["ci95"]
+                    err = 100.0 * (p["estimate"] / tv - 1.0)
+                    half = math.log(hi / p["estimate"])
+                    per[n] = {"identified": True, "error_pct": err, "covered": bool(lo <= tv <= hi),
+                              "false": bool(abs(err) > 5.0) if case == "a"
+                              else bool(abs(math.log(p["estimate"] / tv)) > 3 * half)}  # fmt: skip
+                else:
+                    per[n] = {"identified": False}
+            row[case] = {"params": per, "success": r["success"], "stopped": r["stopped"],
+                         "chi2_ratio": r["chi2_ratio"], "wall_s": r["wall_s"]}  # fmt: skip
+        rows.append(row)
+        if not a.json:
+            print(f"plant {k:2d} " + " ".join(f"{n}×{f[n]:.2f}" for n in NAMES), end="", flush=True)
+            for c in ("a", "b"):
+                cells = [
+                    f"{n} {v['error_pct']:+.2f}%{'' if v['covered'] else '!'}"
+                    if v["identified"]
+                    else f"{n} -"
+                    for n, v in row[c]["params"].items()
+                ]
+                tail = f"({row[c]['wall_s']:.0f} s, χ²r {row[c]['chi2_ratio']:.2f})"
+                print(f" | {c}: {' '.join(cells)} {tail}", end="")
+            print(flush=True)
+    ident_a = [v for r in rows for v in r["a"]["params"].values() if v["identified"]]
+    ident_b = [v for r in rows for v in r["b"]["params"].values() if v["identified"]]
+    walls = [r[c]["wall_s"] for r in rows for c in ("a", "b")]
+    out = {
+        "plants": a.plants,
+        "worst_error_pct": max((abs(v["error_pct"]) for v in ident_a), default=math.nan),
+        "coverage_95": (sum(v["covered"] for v in ident_b) / len(ident_b)) if ident_b else math.nan,
+        "coverage_95_a": (sum(v["covered"] for v in ident_a) / len(ident_a)) if ident_a else math.nan,
+        "intervals_b": len(ident_b),
+        "false_identifications": sum(v["false"] for v in ident_a + ident_b),
+        "refused": {
+            c: {n: sum(not r[c]["params"][n]["identified"] for r in rows) for n in NAMES} for c in ("a", "b")
+        },
+        "fits_at_optimum": sum(r[c]["stopped"] == "optimum" for r in rows for c in ("a", "b")),
+        "median_fit_wall_s": statistics.median(walls),
+        "max_fit_wall_s": max(walls),
+        "design_wall_s": design_s,
+        "design_logdet": d["logdet"],
+        "step_logdet": d["logdet_step"],
+        "trace_s": 2.0,
+        "load_average": os.getloadavg(),
+        "rows": rows,
+    }
+    if a.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            if k != "rows":
+                print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
