@@ -28,7 +28,7 @@ from . import identifiability as ida
 from . import model
 
 BOOT_TICKS = 50  # disabled ticks before the run (the device boots, the controller reads the start position)
-V_FRACTION = 0.8  # reference speed limit: this fraction of the no-load speed K_q·E_max
+V_FRACTION = 1.0  # reference speed limit: this fraction of the no-load speed K_q·E_max
 P_FRACTION = 0.8  # pressure limit: this fraction of the relief pressure (and of the sensor range)
 
 
@@ -138,12 +138,13 @@ def candidate(rng: np.random.Generator, lim: Limits, duration: float, dt: float 
     n = round(duration / dt)
     y: list[float] = [0.0]
     while len(y) < n:
-        kind = rng.choice(["move_hold", "sine", "chirp"], p=[0.6, 0.2, 0.2])
+        kind = rng.choice(["move_hold", "sine", "chirp"], p=[0.7, 0.15, 0.15])
         cur = y[-1]
-        if kind == "move_hold":
-            target = float(rng.uniform(-1, 1)) * lim.stroke
-            y += list(_move(cur, target, lim.speed * rng.uniform(0.6, 1.0), dt))
-            y += [target] * int(rng.uniform(0.05, 0.4) / dt)
+        if kind == "move_hold":  # long fast moves carry most information (valve open, leakage at speed)
+            side = -1.0 if cur > 0 else 1.0 if cur < 0 else float(rng.choice([-1.0, 1.0]))
+            target = side * float(rng.uniform(0.6, 1.0)) * lim.stroke
+            y += list(_move(cur, target, lim.speed * rng.uniform(0.8, 1.0), dt))
+            y += [target] * int(rng.uniform(0.02, 0.2) / dt)  # short: long holds stick-slip
         else:
             d = rng.uniform(0.3, 0.8)
             f0 = rng.uniform(0.5, 3.0)

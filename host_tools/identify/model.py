@@ -120,24 +120,41 @@ def params_at(base, names: list[str], p0: np.ndarray, theta: np.ndarray, **extra
 
 def noise_realisations(commands, params, *, count: int = 32, seed: int = 0, fd: bool = False) -> dict:
     """``count`` seeded realisations of what the sensors and the wire add to the noise-free Feedback of
-    ``params`` on these commands: {signal: (ticks, count)}. Pressure columns have their mean removed."""
+    ``params`` on these commands: {signal: (ticks, count)}. Pressure columns have their mean removed.
+
+    Each realisation also shifts the start position Y0 by a uniform fraction of the position's wire step:
+    the encoder is not dithered, so during a hold its quantisation error is a constant the fit cannot tell
+    from a parameter's effect; where the trace sits on the encoder grid is unknown, and drawing it makes
+    that error part of the spread instead of an unseen bias."""
     from emulator import sim
 
-    quiet = sim.simulate_batch(
-        commands, [params.replace(**QUIET)], quantize=False, fd=fd, signals=FIT_SIGNALS
-    )
+    rng = np.random.default_rng(seed)
+    step = max(float(params.enc_res), position_wire_step(fd))
+    sets = [params.replace(Y0=float(params.Y0 + rng.uniform(-0.5, 0.5) * step)) for _ in range(count)]
     out: dict[str, list[np.ndarray]] = {s: [] for s in FIT_SIGNALS}
     for c0 in range(0, count, 16):
-        k = min(16, count - c0)
+        chunk = sets[c0 : c0 + 16]
         noisy = sim.simulate_batch(
-            commands, [params] * k, seed=seed + 7919 * c0, quantize=True, fd=fd, signals=FIT_SIGNALS
+            commands, chunk, seed=seed + 7919 * c0, quantize=True, fd=fd, signals=FIT_SIGNALS
+        )
+        quiet = sim.simulate_batch(
+            commands, [q.replace(**QUIET) for q in chunk], quantize=False, fd=fd, signals=FIT_SIGNALS
         )
         for s in FIT_SIGNALS:
-            out[s].append(noisy[s] - quiet[s][:, :1])
+            out[s].append(noisy[s] - quiet[s])
     res = {s: np.concatenate(v, axis=1) for s, v in out.items()}
     for s in OFFSET_SIGNALS:
         res[s] = res[s] - res[s].mean(axis=0, keepdims=True)
     return res
+
+
+def position_wire_step(fd: bool = False) -> float:
+    """The Feedback Position's resolution on the wire [m], from the DBC."""
+    from dbc.codec import UNIT_TO_SI, Codec
+
+    c = Codec(fd=fd)
+    sig = c.db.get_message_by_frame_id(c.frame_id("Feedback", 1)).get_signal_by_name("Position")
+    return float(sig.scale) * UNIT_TO_SI[sig.unit]
 
 
 def seed_noise(commands, params, seed: int, fd: bool) -> dict[str, np.ndarray]:

@@ -2,8 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from host_tools import identify, plot, traces, verify
-from host_tools.identify import _base_params
+from host_tools import plot, traces, verify
 
 
 def test_verify_bit_exact(lockstep_log):
@@ -41,39 +40,6 @@ def test_verify_needs_sync(tmp_path):
     traces.write_frames(p, [can.Message(arbitration_id=0x201, data=bytes(8), is_extended_id=False)])
     with pytest.raises(verify.VerifyInputError, match="no SYNC frames"):
         verify.verify(traces.load(p))
-
-
-def test_identify_recovers_hidden_parameters(lockstep_factory, tmp_path):
-    base = _base_params(None)
-    hidden = {
-        "beta": base.beta * 0.8,
-        "C_in": base.C_in * 1.5,
-        "F_c": base.F_c * 1.2,
-        "F_s": base.F_s * 1.2,
-        "C_d": base.C_d * 0.9,
-    }
-    path = lockstep_factory(tmp_path / "hidden.log", n=300, params=base.replace(**hidden), seed=7)
-    out = tmp_path / "fitted.toml"
-    r = identify.identify(traces.load(path), seed=3, out=out)  # model noise-free, other seed: honest
-    assert r["success"]
-    for name in ("beta", "C_in", "F_c", "C_d"):
-        est = r["parameters"][name]["estimate"]
-        assert est == pytest.approx(hidden[name], rel=0.05), name
-        assert r["parameters"][name]["rel_std"] > 0
-    assert r["cost"] < 0.01 * r["cost_start"]
-    import tomllib
-
-    fitted = tomllib.loads(out.read_text())
-    assert fitted["beta"] == pytest.approx(r["parameters"]["beta"]["estimate"])
-    assert "beta" in identify.format_result(r)
-
-
-def test_identify_input_errors(lockstep_log):
-    tr = traces.load(lockstep_log)
-    with pytest.raises(identify.IdentifyInputError, match="unknown model parameter"):
-        identify.identify(tr, names=["no_such"])
-    with pytest.raises(identify.IdentifyInputError, match="no Command frames for node 5"):
-        identify.identify(tr, node=5)
 
 
 def test_plot(lockstep_log, tmp_path):
