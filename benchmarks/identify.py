@@ -23,6 +23,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -36,13 +37,48 @@ def plant(base, rng):
     return base.replace(**kw), f
 
 
+def summary(rows, design_info, loads):
+    """The figures over all plants' rows (see the module docstring)."""
+    ident_a = [v for r in rows for v in r["a"]["params"].values() if v["identified"]]
+    ident_b = [v for r in rows for v in r["b"]["params"].values() if v["identified"]]
+    walls = [r[c]["wall_s"] for r in rows for c in ("a", "b")]
+    out = {
+        "plants": len(rows),
+        "worst_error_pct": max((abs(v["error_pct"]) for v in ident_a), default=math.nan),
+        "coverage_95": (sum(v["covered"] for v in ident_b) / len(ident_b)) if ident_b else math.nan,
+        "coverage_95_a": (sum(v["covered"] for v in ident_a) / len(ident_a)) if ident_a else math.nan,
+        "intervals_b": len(ident_b),
+        "false_identifications": sum(v["false"] for v in ident_a + ident_b),
+        "refused": {
+            c: {n: sum(not r[c]["params"][n]["identified"] for r in rows) for n in NAMES} for c in ("a", "b")
+        },
+        "fits_at_optimum": sum(r[c]["stopped"] == "optimum" for r in rows for c in ("a", "b")),
+        "median_fit_wall_s": statistics.median(walls),
+        "median_fit_cpu_s": statistics.median(r[c]["cpu_s"] for r in rows for c in ("a", "b")),
+        "max_fit_wall_s": max(walls),
+        "design": design_info,
+        "trace_s": 2.0,
+        "load_average": loads,
+        "rows": rows,
+    }
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", type=int, default=20)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--candidates", type=int, default=12)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--range", metavar="A:B", help="only plants A..B-1 (same draws; for parallel halves)")
+    ap.add_argument("--merge", nargs="+", metavar="JSON", help="summarise the rows of earlier --json runs")
     a = ap.parse_args(argv)
+    if a.merge:
+        parts = [json.loads(Path(f).read_text()) for f in a.merge]
+        rows = sorted((r for p in parts for r in p["rows"]), key=lambda r: r["plant"])
+        out = summary(rows, parts[0]["design"], [p["load_average"] for p in parts])
+        print(json.dumps(out) if a.json else "\n".join(f"{k}: {v}" for k, v in out.items() if k != "rows"))
+        return 0
     from firmware_model.params import IEHAParams
     from host_tools.identify import core, design
 
@@ -53,8 +89,11 @@ def main(argv=None) -> int:
     design_s = time.perf_counter() - t0
     rng = np.random.default_rng(a.seed)
     rows = []
+    k0, k1 = (int(x) for x in a.range.split(":")) if a.range else (0, a.plants)
     for k in range(a.plants):
         truth, f = plant(base, rng)
+        if not k0 <= k < k1:
+            continue
         tr = design.closed_loop(traj, truth, seed=1000 + k, duration=2.0).trace(f"plant{k}")
         row = {"plant": k, "factors": f}
         for case, seed in (("a", 1000 + k), ("b", 5000 + k)):
@@ -72,44 +111,21 @@ def main(argv=None) -> int:
                               else bool(abs(math.log(p["estimate"] / tv)) > 3 * half)}  # fmt: skip
                 else:
                     per[n] = {"identified": False}
-            row[case] = {"params": per, "success": r["success"], "stopped": r["stopped"],
-                         "chi2_ratio": r["chi2_ratio"], "wall_s": r["wall_s"]}  # fmt: skip
+            keep = ("success", "stopped", "chi2_ratio", "wall_s", "cpu_s")
+            row[case] = {"params": per, **{key: r[key] for key in keep}}
         rows.append(row)
-        if not a.json:
-            print(f"plant {k:2d} " + " ".join(f"{n}×{f[n]:.2f}" for n in NAMES), end="", flush=True)
-            for c in ("a", "b"):
-                cells = [
-                    f"{n} {v['error_pct']:+.2f}%{'' if v['covered'] else '!'}"
-                    if v["identified"]
-                    else f"{n} -"
-                    for n, v in row[c]["params"].items()
-                ]
-                tail = f"({row[c]['wall_s']:.0f} s, χ²r {row[c]['chi2_ratio']:.2f})"
-                print(f" | {c}: {' '.join(cells)} {tail}", end="")
-            print(flush=True)
-    ident_a = [v for r in rows for v in r["a"]["params"].values() if v["identified"]]
-    ident_b = [v for r in rows for v in r["b"]["params"].values() if v["identified"]]
-    walls = [r[c]["wall_s"] for r in rows for c in ("a", "b")]
-    out = {
-        "plants": a.plants,
-        "worst_error_pct": max((abs(v["error_pct"]) for v in ident_a), default=math.nan),
-        "coverage_95": (sum(v["covered"] for v in ident_b) / len(ident_b)) if ident_b else math.nan,
-        "coverage_95_a": (sum(v["covered"] for v in ident_a) / len(ident_a)) if ident_a else math.nan,
-        "intervals_b": len(ident_b),
-        "false_identifications": sum(v["false"] for v in ident_a + ident_b),
-        "refused": {
-            c: {n: sum(not r[c]["params"][n]["identified"] for r in rows) for n in NAMES} for c in ("a", "b")
-        },
-        "fits_at_optimum": sum(r[c]["stopped"] == "optimum" for r in rows for c in ("a", "b")),
-        "median_fit_wall_s": statistics.median(walls),
-        "max_fit_wall_s": max(walls),
-        "design_wall_s": design_s,
-        "design_logdet": d["logdet"],
-        "step_logdet": d["logdet_step"],
-        "trace_s": 2.0,
-        "load_average": os.getloadavg(),
-        "rows": rows,
-    }
+        log = sys.stderr if a.json else sys.stdout  # per-plant lines: to stderr with --json
+        print(f"plant {k:2d} " + " ".join(f"{n}×{f[n]:.2f}" for n in NAMES), end="", file=log)
+        for c in ("a", "b"):
+            cells = [
+                f"{n} {v['error_pct']:+.2f}%{'' if v['covered'] else '!'}" if v["identified"] else f"{n} -"
+                for n, v in row[c]["params"].items()
+            ]
+            tail = f"({row[c]['wall_s']:.0f} s, χ²r {row[c]['chi2_ratio']:.2f})"
+            print(f" | {c}: {' '.join(cells)} {tail}", end="", file=log)
+        print(file=log, flush=True)
+    info = {"design_wall_s": design_s, "design_logdet": d["logdet"], "step_logdet": d["logdet_step"]}
+    out = summary(rows, info, [os.getloadavg()])
     if a.json:
         print(json.dumps(out))
     else:

@@ -55,7 +55,7 @@ def identify(
     """Fit ``names`` to the trace. ``seed``: the trace's sensor-noise seed if known (a lock-step emulator
     trace); None (hardware) fits the noise-free model. ``base`` (IEHAParams) overrides ``start``.
     Identifiable parameters get an estimate and a 95 % interval; the others are refused with a reason."""
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     names = list(names)
     base = base if base is not None else model.base_params(start)
     _check_names(base, names)
@@ -200,6 +200,7 @@ def identify(
         "evaluations": evaluations,
         "model_ticks": model_ticks,
         "wall_s": time.perf_counter() - wall0,
+        "cpu_s": time.process_time() - cpu0,  # this process's CPU time: the figure a loaded machine keeps
         "output": str(out) if out else None,
     }
 

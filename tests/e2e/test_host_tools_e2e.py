@@ -168,15 +168,17 @@ def test_identify_from_a_closed_loop_trace(procs, bus, tmp_path, run_ctl_json):
         duration="0.35",
         trajectory="trapezoid:0.002:0.012:0.5:0.05",
     )
-    r = run_ctl_json("identify", str(trace), "--max-ticks", "350", "--max-nfev", "60")
-    assert r["success"] and r["cost"] < 0.2 * r["cost_start"]
+    r = run_ctl_json("identify", str(trace), "--max-ticks", "350", "--seed", "5", "--starts", "2")
+    assert r["success"] and r["stopped"] == "optimum" and r["cost"] < 0.2 * r["cost_start"]
     want = {"beta": 640e6, "C_in": 1.5e-13, "F_c": 6.0, "C_d": 0.558}
     for name in ("beta", "F_c", "C_d"):
         assert r["parameters"][name]["estimate"] == pytest.approx(want[name], rel=0.05), name
-    # a short closed-loop move says little about leakage: the fit must say so, and be right within it
+    # a short closed-loop move says little about leakage: the fit must refuse it, or be right within it
     p = r["parameters"]["C_in"]
-    assert p["rel_std"] > 0.03
-    assert abs(p["estimate"] / want["C_in"] - 1) < 3 * p["rel_std"]
+    if p["identifiable"]:
+        assert p["ci95"][0] <= want["C_in"] <= p["ci95"][1]
+    else:
+        assert "estimate" not in p and "C_in is not identifiable" in p["reason"]
 
 
 def test_record_loses_nothing_at_full_bus_load(procs, bus, tmp_path, run_ctl_json):
