@@ -72,6 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--range", metavar="A:B", help="only plants A..B-1 (same draws; for parallel halves)")
     ap.add_argument("--merge", nargs="+", metavar="JSON", help="summarise the rows of earlier --json runs")
+    ap.add_argument("--partial", metavar="JSON", help="rewrite this file after each plant")
     a = ap.parse_args(argv)
     if a.merge:
         parts = [json.loads(Path(f).read_text()) for f in a.merge]
@@ -114,6 +115,9 @@ def main(argv=None) -> int:
             keep = ("success", "stopped", "chi2_ratio", "wall_s", "cpu_s")
             row[case] = {"params": per, **{key: r[key] for key in keep}}
         rows.append(row)
+        if a.partial:
+            info = {"design_logdet": d["logdet"], "step_logdet": d["logdet_step"]}
+            Path(a.partial).write_text(json.dumps(summary(rows, info, [os.getloadavg()])))
         log = sys.stderr if a.json else sys.stdout  # per-plant lines: to stderr with --json
         print(f"plant {k:2d} " + " ".join(f"{n}×{f[n]:.2f}" for n in NAMES), end="", file=log)
         for c in ("a", "b"):

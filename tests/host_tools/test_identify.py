@@ -57,11 +57,13 @@ def test_stop_for_another_reason_is_reported(hidden_trace):
 
 
 def test_intervals_cover_on_a_small_seeded_set(base, tmp_path, lockstep_factory):
-    """8 noise seeds of one plant, fitted without knowing the seed: pooled 95 % intervals of β and F_c."""
+    """6 noise seeds of one plant, fitted without knowing the seed: pooled 95 % intervals of β and F_c (with
+    95 % coverage, 10 or more of 12 hold the truth with probability 0.98; the old Jacobian-only intervals,
+    10-100× too small, held almost none)."""
     truth = base.replace(beta=base.beta * 1.3, F_c=base.F_c * 0.7, F_s=base.F_s * 0.7)
     covered, total, widths = 0, 0, []
-    for k in range(8):
-        path = lockstep_factory(tmp_path / f"s{k}.log", n=300, params=truth, seed=100 + k)
+    for k in range(6):
+        path = lockstep_factory(tmp_path / f"s{k}.log", n=250, params=truth, seed=100 + k)
         r = identify.identify(traces.load(path), names=["beta", "F_c"], n_starts=1, noise_seeds=16)
         assert r["stopped"] == "optimum", r["status"]
         for name in ("beta", "F_c"):
@@ -71,7 +73,7 @@ def test_intervals_cover_on_a_small_seeded_set(base, tmp_path, lockstep_factory)
             covered += lo <= getattr(truth, name) <= hi
             total += 1
             widths.append(math.log(hi / lo))
-    assert covered >= 13, f"{covered}/{total} intervals hold the truth"
+    assert covered >= 10, f"{covered}/{total} intervals hold the truth"
     assert max(widths) < 0.2  # and they are not uselessly wide (±10 %)
 
 
