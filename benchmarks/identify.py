@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     if a.merge:
         parts = [json.loads(Path(f).read_text()) for f in a.merge]
         rows = sorted((r for p in parts for r in p["rows"]), key=lambda r: r["plant"])
-        out = summary(rows, parts[0]["design"], [p["load_average"] for p in parts])
+        out = summary(rows, parts[0]["design"], [la for p in parts for la in p["load_average"]])
         print(json.dumps(out) if a.json else "\n".join(f"{k}: {v}" for k, v in out.items() if k != "rows"))
         return 0
     from firmware_model.params import IEHAParams
