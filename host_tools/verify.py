@@ -67,8 +67,7 @@ def run_identity(trace: Trace, nodes: list[int]) -> tuple[dict[str, Any] | None,
 def _settings(trace, nodes, params, firmware_params, seed):
     """Seed, plant and firmware parameters, rate: explicit option > trace header > default; and from where."""
     from emulator import app
-    from firmware_model.device_params import FirmwareParams
-    from firmware_model.params import IEHAParams, ParamError
+    from emulator.model import FirmwareParams, IEHAParams, ParamError
 
     ident, note = run_identity(trace, nodes)
     notes = [note] if note else []

@@ -50,7 +50,7 @@ class IdentifyInputError(ValueError):
 
 def base_params(start: str | Path | None = None):
     """IEHAParams from a TOML file, or the model's defaults (Appendix I + assumptions)."""
-    from firmware_model.params import IEHAParams, ParamError
+    from emulator.model import IEHAParams, ParamError
 
     if start is None:
         return IEHAParams()

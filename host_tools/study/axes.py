@@ -57,8 +57,7 @@ class Axis:
 def resolve_key(base: dict[str, Any], key: str) -> tuple[str, Any]:
     """Where an axis key lands in a run spec: (kind, target); KeyError with a one-line reason."""
     from emulator.faults import FAULT_TYPES
-    from firmware_model.device_params import FirmwareParams
-    from firmware_model.params import IEHAParams
+    from emulator.model import FirmwareParams, IEHAParams
 
     head, _, name = key.partition(".")
     if not name:
@@ -128,8 +127,7 @@ def apply_point(base: dict[str, Any], point: dict[str, float], seed: int) -> dic
 
 
 def _is_int_field(kind: str, name: str) -> bool:
-    from firmware_model.device_params import FirmwareParams
-    from firmware_model.params import IEHAParams
+    from emulator.model import FirmwareParams, IEHAParams
 
     cls = IEHAParams if kind == "plant" else FirmwareParams
     f = next(f for f in dataclasses.fields(cls) if f.name == name)

@@ -209,8 +209,7 @@ class ControllerClock:
 def _emulator(spec: dict[str, Any], preamble_ticks: int):
     from emulator.api import Emulator
     from emulator.faults import make_fault
-    from firmware_model.device_params import FirmwareParams
-    from firmware_model.params import IEHAParams
+    from emulator.model import FirmwareParams, IEHAParams
 
     rate = float(spec["rate_hz"])
     faults = []

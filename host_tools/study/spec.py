@@ -437,8 +437,7 @@ class _Parser:
 
     def check_spec(self, spec: dict[str, Any], where: str, axes: list[Axis]) -> None:
         from emulator.faults import FaultError, make_fault
-        from firmware_model.device_params import FirmwareParams
-        from firmware_model.params import IEHAParams, ParamError
+        from emulator.model import FirmwareParams, IEHAParams, ParamError
 
         def fail(key: str, e: Exception) -> StudyError:
             return self.err(key, f"{e}" + (f" (at {where})" if axes else ""))
