@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import math
 import os
+import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -20,6 +21,8 @@ from typing import Any
 from .buses import BusSpec, parse_bus_spec, resolve, resolve_args
 from .faults import Fault, load_scenario, parse_cli_fault
 from .runner import Link, Runner
+
+COMPILING = "ieha-emu: compiling the model kernels (once, about a minute)…"
 
 
 @dataclass
@@ -144,8 +147,12 @@ class Run:
     """Engines + links + runner for one configuration."""
 
     def __init__(self, cfg: RunConfig, stop: Any = None, log: Any = None, opener: Any = None) -> None:
+        from firmware_model.warmup import warmup
+
         from .engine import Engine
 
+        # compile (or load) every model kernel now: no loop may wait on numba inside its first tick
+        warmup(lambda: print(COMPILING, file=log or sys.stderr, flush=True))
         self.cfg = cfg
         if cfg.margin_us * 1000 >= 1e9 / cfg.rate and cfg.rt:
             raise ValueError("--margin-us must be shorter than the tick period with --rt (never spin 100 %)")

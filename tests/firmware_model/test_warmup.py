@@ -1,0 +1,46 @@
+"""firmware_model.warmup: after it, no code path of the emulator or the model compiles anything new."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_model import warmup as W
+
+
+def _signatures() -> dict[str, int]:
+    return {k: len(d.signatures) for k, d in W.dispatchers().items()}
+
+
+def test_warmup_covers_every_kernel_signature_the_runtime_uses():
+    W.warmup()
+    names = set(W.dispatchers())
+    # the 5 kernels and the 16 component functions they inline: one cache index file each
+    assert len(names) == 21 and {"_kernel.step_kernel", "sensors._measure_kernel"} <= names
+    before = _signatures()
+    assert all(n >= 1 for n in before.values())
+
+    from emulator.api import Emulator
+    from firmware_model.params import IEHAParams
+    from firmware_model.plant import Plant, simulate
+    from firmware_model.sensors import Sensors
+
+    with Emulator(bus=None, mode="fast", nodes=[1, 2], seed=3) as emu:
+        emu.step(300)
+        emu.set_external_force(1, 100.0)
+        emu.inject("sensor_bias", node=1, sensor="position", value=1e-3, duration_ticks=3)
+        emu.inject("sensor_stuck", node=2, sensor="p_a", duration_ticks=3)
+        emu.step(20)
+    with Emulator(bus=None, mode="lockstep", nodes=[1]) as emu:
+        emu.step(10)
+    p = IEHAParams()
+    plant = Plant([p, p])
+    plant.spool_stuck = [True, False]
+    plant.step([1, 2], [1e-5, 0.1], [0.0, 10.0], record=True)
+    Sensors([p, p], 2).measure(plant.state)
+    simulate(p, 5, drive_mode=1, setpoint=1e-5)
+    assert _signatures() == before  # nothing compiled after the warm-up
+
+
+def test_warmup_reports_a_warm_cache_as_warm():
+    W.warmup()
+    assert W.cache_is_warm()  # the compile just above (or an earlier one) wrote every index file
