@@ -56,7 +56,7 @@ def cache_is_warm() -> bool:
             index = cache._cache_file._load_index() if cache is not None else {}
             if not index:
                 return False
-    except Exception:  # noqa: BLE001 - numba internals may change; then we just say "compiling"
+    except Exception:  # numba internals may change: then we just say "compiling"
         return False
     return True
 
