@@ -99,14 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--timeout",
         type=_pos_float,
-        default=2.0,
-        help="seconds without an answer from a node before giving up (default 2)",
+        help="seconds to wait for every node to answer and leave BOOT before giving up "
+        "(default track.CONNECT_TIMEOUT, 30)",
     )
     t.add_argument(
         "--feedback-timeout",
         type=_pos_float,
-        default=0.25,
-        help="--sync: seconds to wait for a tick's feedback before counting it missed (0.25)",
+        help="--sync: seconds to wait for a tick's feedback before counting it missed "
+        "(default track.SYNC_FEEDBACK_TIMEOUT, 2: a lost SYNC, not a slow machine)",
     )
     t.add_argument("--no-reset", action="store_true", help="do not reset a device found in FAULT; fail")
     t.add_argument("--e2e-max-delta", type=_pos_int, default=3, help="accepted Feedback counter advance (3)")
@@ -327,12 +327,13 @@ def cmd_track(args: argparse.Namespace) -> int:
         sync=args.sync,
         gains=gains,
         absolute=args.absolute,
-        connect_timeout=args.timeout,
-        feedback_timeout=args.feedback_timeout,
+        connect_timeout=args.timeout or track.CONNECT_TIMEOUT,
+        feedback_timeout=args.feedback_timeout or track.SYNC_FEEDBACK_TIMEOUT,
         reset_faults=not args.no_reset,
         fd=spec.fd,
         e2e_max_delta=args.e2e_max_delta,
         progress=_progress_default() if args.progress is None else args.progress,
+        on_wait=lambda line: info(args, f"ieha-ctl track: {line}"),
     )
     log = None
     try:

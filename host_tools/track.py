@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -50,6 +51,14 @@ FAULT_NAMES = {
     9: "INVALID_SETPOINT",
 }
 BOOT, DISABLED, ENABLED, FAULT = 0, 1, 2, 3
+
+# Timeouts (s). Each guards against a device that is really absent or gone, never a slow one: a freshly
+# started emulator takes seconds to import and boot (more on a loaded machine), and a loaded machine can
+# stall either process for a good fraction of a second.
+CONNECT_TIMEOUT = 30.0  # no answer (or still BOOT) at the start -> "no feedback from node ..."
+WAIT_REPORT_S = 3.0  # while connecting, "waiting for node 1 on ..." this often
+LOST_TIMEOUT = 5.0  # no feedback at all during the run -> "lost during the run"
+SYNC_FEEDBACK_TIMEOUT = 2.0  # --sync: feedback k not there after this -> counted missed (a lost SYNC)
 MODE_DISABLED, MODE_SPOOL = 0, 1
 
 
@@ -76,14 +85,16 @@ class TrackConfig:
     sync: bool = False
     gains: Gains = field(default_factory=Gains)
     absolute: bool = False
-    connect_timeout: float = 2.0  # s without any answer from a node -> TrackError
-    feedback_timeout: float = 0.25  # --sync: s to wait for feedback k before counting it missed
+    connect_timeout: float = CONNECT_TIMEOUT  # s for every node to answer and leave BOOT -> TrackError
+    feedback_timeout: float = SYNC_FEEDBACK_TIMEOUT  # --sync: s to wait for feedback k before it is missed
+    lost_timeout: float = LOST_TIMEOUT  # s without feedback during the run -> TrackError
     reset_faults: bool = True
     fd: bool = False
     e2e_max_delta: int = 3
     disable_ticks: int = 5
     spin_margin: float = 200e-6  # free-running: sleep until this long before a deadline, then spin
     progress: bool = False
+    on_wait: Callable[[str], None] | None = None  # told "waiting for node 1 on ..." while connecting
 
 
 @dataclass
@@ -190,6 +201,16 @@ class Controller:
                 raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
             if msg is not None:
                 self._handle(msg)
+        # the deadline can pass while *this* process was descheduled, with the answer already queued:
+        # read what is there before calling anything missed
+        while not all(link.got_tick for link in self.links.values()):
+            try:
+                msg = self.bus.recv(0.0)
+            except (can.CanError, OSError, ValueError) as exc:
+                raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
+            if msg is None:
+                break
+            self._handle(msg)
         return [n for n, link in self.links.items() if not link.got_tick]
 
     def _handle(self, msg: can.Message) -> None:
@@ -277,7 +298,9 @@ class Controller:
 
     def connect(self) -> None:
         """Wait until every node answers and has left BOOT; reset faults (FaultReset edge in DISABLED)."""
-        t_end = time.monotonic() + self.cfg.connect_timeout
+        t0 = time.monotonic()
+        t_end = t0 + self.cfg.connect_timeout
+        next_report = t0 + WAIT_REPORT_S
         # sync: need a few consecutive in-step ticks so the SYNC↔Tick offset is right
         in_step = 0
         while True:
@@ -294,7 +317,17 @@ class Controller:
                     in_step += 1
             if not silent and not booting and (not self.cfg.sync or in_step >= 3):
                 break
-            if time.monotonic() > t_end:
+            now = time.monotonic()
+            if now >= next_report and self.cfg.on_wait is not None:
+                waiting = silent or booting or list(self.cfg.nodes)
+                what = "to leave BOOT" if not silent and booting else ""
+                self.cfg.on_wait(
+                    f"waiting for node{'s' if len(waiting) > 1 else ''} {', '.join(map(str, waiting))} "
+                    f"on {self.bus_name}{' ' + what if what else ''}… ({now - t0:.0f} s; giving up after "
+                    f"{self.cfg.connect_timeout:g} s, --timeout)"
+                )
+                next_report = now + WAIT_REPORT_S
+            if now > t_end:
                 if silent:
                     raise self.no_answer(silent, "feedback")
                 if booting:
@@ -342,7 +375,7 @@ class Controller:
         """Command DISABLED until every node reports it (or FAULT), at most ``connect_timeout``."""
         for _ in range(self.cfg.disable_ticks):
             self.idle_tick(MODE_DISABLED)
-        t_end = time.monotonic() + self.cfg.connect_timeout
+        t_end = time.monotonic() + self.cfg.lost_timeout
         while any(link.state == ENABLED for link in self.links.values()) and time.monotonic() < t_end:
             self.idle_tick(MODE_DISABLED)
 
@@ -417,10 +450,14 @@ def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> d
             n = nodes[states.index(FAULT)]
             fault = {"node": n, "tick": i}
             break
-        stale = [n for n in nodes if time.monotonic() - ctl.links[n].t_fb > cfg.connect_timeout]
+        lost_after = max(cfg.lost_timeout, 2 * cfg.feedback_timeout) if cfg.sync else cfg.lost_timeout
+        stale = [n for n in nodes if time.monotonic() - ctl.links[n].t_fb > lost_after]
         if stale:
             ctl.disable()
-            raise ctl.no_answer(stale, "feedback (lost during the run)")
+            raise TrackError(
+                f"feedback from node{'s' if len(stale) > 1 else ''} {', '.join(map(str, stale))} on "
+                f"{bus_name} lost during the run: none for {lost_after:g} s"
+            )
         if bar is not None:
             bar.update(1)
         i += 1
