@@ -35,7 +35,8 @@ import numpy as np
 from . import protocol
 from .controller import Gains, PositionController
 from .jitter import stats
-from .trajectories import Trajectory
+from .response import step_metrics
+from .trajectories import Step, Trajectory
 
 STATE_NAMES = {0: "BOOT", 1: "DISABLED", 2: "ENABLED", 3: "FAULT"}
 FAULT_NAMES = {
@@ -491,6 +492,11 @@ def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> d
             "saturated_fraction": float(sat[j] / max(1, len(e))),
             "final_state": STATE_NAMES.get(link.state, str(link.state)),
         }
+        traj = cfg.trajectories[n]
+        if isinstance(traj, Step):  # Y_k = Y*_k − e_k at the ticks that ran
+            per_node[str(n)]["step"] = step_metrics(
+                t_traj, y_ref_all[:, j] - err[:, j], float(y_ref_all[-1, j]), traj.amplitude, traj.t0
+            )
     rej_total: Counter = Counter()
     for link in ctl.links.values():
         rej_total.update(link.rejections)
@@ -509,6 +515,7 @@ def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> d
         "max_error_m": max((p["max_error_m"] for p in per_node.values()), default=math.nan),
         "final_error_m": max((p["final_error_m"] for p in per_node.values()), default=math.nan),
         "missed_feedback": sum(p["missed_feedback"] for p in per_node.values()),
+        "feedback_frames": sum(p["feedback_frames"] for p in per_node.values()),
         "e2e_rejections": {"total": int(sum(rej_total.values())), **dict(rej_total)},
         "foreign_frames": ctl.foreign,
         "loop": _loop_stats(cfg.sync, lateness[:n_done], compute[:n_done], rtt[:n_done], skipped),
@@ -566,6 +573,14 @@ def format_result(r: dict[str, Any]) -> str:
             f"missed {p['missed_feedback']}  e2e-rejected {rej}  saturated "
             f"{p['saturated_fraction'] * 100:.1f} %  state {p['final_state']}"
         )
+        if "step" in p:
+            st = p["step"]
+            settle = st["settling_time_s"]
+            lines.append(
+                f"          step: settling (2 %) "
+                f"{f'{settle * 1e3:.0f} ms' if math.isfinite(settle) else 'not within the run'}, "
+                f"overshoot {st['overshoot_pct']:.1f} %"
+            )
     lp = r["loop"]
     c = lp["compute_s"]
     if "round_trip_s" in lp:

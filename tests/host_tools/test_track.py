@@ -52,9 +52,14 @@ def test_free_running(fake_device, ctl_bus):
     assert "wake_lateness_s" in r["loop"]
 
 
+# A dropped feedback is only known by its timeout; a loaded machine can stall this process (controller and
+# fake device) for tens of ms, so the timeout is well above such a stall (each real drop costs it once).
+DROP_TIMEOUT = 0.3
+
+
 def test_missed_feedback_is_counted(fake_device, ctl_bus):
     fake_device(lockstep=True, drop_every=50)
-    r = track.run(ctl_bus, _cfg(duration=0.5, sync=True, feedback_timeout=0.02), "virtual")
+    r = track.run(ctl_bus, _cfg(duration=0.5, sync=True, feedback_timeout=DROP_TIMEOUT), "virtual")
     assert r["missed_feedback"] == pytest.approx(10, abs=1)
 
 
@@ -62,7 +67,7 @@ def test_sync_recovers_when_the_device_misses_a_sync(fake_device, ctl_bus):
     # a SYNC lost in the middle of the run: the device's tick count lags ours from then on; the controller
     # must re-anchor on the next feedback instead of timing out on every later tick
     fake_device(lockstep=True, ignore_syncs=(200,))
-    r = track.run(ctl_bus, _cfg(duration=0.5, sync=True, feedback_timeout=0.02), "virtual")
+    r = track.run(ctl_bus, _cfg(duration=0.5, sync=True, feedback_timeout=DROP_TIMEOUT), "virtual")
     assert r["ok"] and 1 <= r["missed_feedback"] <= 3
 
 
