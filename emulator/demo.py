@@ -7,8 +7,14 @@ processes with the host tools, as a user would start them: ``ieha-ctl record`` c
 ``ieha-ctl jitter`` analyse the trace. The emulator does not import host_tools (dependency direction:
 host_tools sits on top); a missing host command is a clear error, not a traceback.
 
+Order, so that no clock waits on anything: the model kernels are compiled (or loaded from numba's cache)
+first; the controller starts only once the emulator ticks and the recorder says it records. At the end the
+demo judges itself (:func:`verdict`): a run the machine could not hold (skipped slots, missed feedback, a
+controller stall that tripped the watchdog) exits 3 "not meaningful" with the figures; a representative
+run that misses the stated expectations (``EXPECT``) exits 1.
+
 Output in ``--out`` (default ``out/demo``): ``trace.log`` (candump format), ``signals.png``,
-``jitter.png``, ``emulator-metrics.json``, ``summary.json``, and a printed summary.
+``jitter.png``, ``emulator-metrics.json``, ``summary.json`` (with the verdict), and a printed summary.
 """
 
 from __future__ import annotations
@@ -21,13 +27,30 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from .buses import BusError, resolve_args
 
-EXIT_RUNTIME = 1
+EXIT_RUNTIME = 1  # an error, or a representative run that missed the expectations
+EXIT_NOT_REPRESENTATIVE = 3  # the machine could not hold the 1 kHz loops: results not meaningful
+READY_TIMEOUT = 120.0  # s for the emulator's first tick / the recorder's start line (a loaded machine)
+
+# What a representative run must show (5 mm step, 3 mm / 0.5 Hz sine; default gains). The model itself, in
+# lock-step (`track --sync`, no timing noise), settles the step in 0.69 s with no overshoot and tracks the
+# sine within 0.3 % RMS of its amplitude; the limits leave room for a realtime run's timing.
+EXPECT = {
+    "step_settling_s": 1.0,  # 2 % band of the step
+    "step_overshoot_pct": 5.0,
+    "step_final_error_m": 0.05e-3,
+    "sine_rms_of_amplitude": 0.05,  # RMS error / sine amplitude
+}
+SINE_AMPLITUDE = 0.003
+# Beyond these the run says more about the machine than about the model.
+MAX_SKIPPED_SHARE = 0.05  # emulator slots skipped (overruns / slots), or controller ticks skipped
+MAX_MISSED_SHARE = 0.05  # feedback frames missed by the controller / ticks
 
 
 class DemoError(RuntimeError):
@@ -96,6 +119,9 @@ def _demo(args: argparse.Namespace) -> int:
     for sub in ("record", "track", "plot", "jitter"):
         _run([*ctl, sub, "--help"], f"ieha-ctl {sub}", 60)
     from firmware_model.device_params import FirmwareParams
+    from firmware_model.warmup import warmup
+
+    warmup(lambda: print("ieha-emu demo: compiling the model kernels (once, about a minute)…", flush=True))
 
     # A shared or slow machine can stall the controller process for tens of ms; with the default 20 ms
     # watchdog such a stall is a COMMAND_TIMEOUT and the demo would end in FAULT. 100 ms keeps the demo
@@ -103,7 +129,15 @@ def _demo(args: argparse.Namespace) -> int:
     fw = FirmwareParams(watchdog_timeout=0.1)
     print("ieha-emu demo: emulator node 1, realtime 1 kHz, watchdog 100 ms (default 20 ms)", flush=True)
     emu_log = io.StringIO()
+    results: dict[str, Any] = {}
+    stalled: str | None = None
     with Emulator(spec, nodes=[1], mode="realtime", seed=args.seed, firmware_params=fw, log=emu_log) as emu:
+        t_end = time.monotonic() + READY_TIMEOUT
+        while emu.tick == 0:
+            if time.monotonic() > t_end:
+                raise DemoError(f"the emulator did not tick within {READY_TIMEOUT:g} s (READY_TIMEOUT)")
+            time.sleep(0.01)
+        print(f"ieha-emu demo: emulator running (tick {emu.tick})", flush=True)
         rec = subprocess.Popen(
             [*ctl, "record", *bargs, "-o", str(trace)],
             stdout=subprocess.PIPE,
@@ -111,32 +145,22 @@ def _demo(args: argparse.Namespace) -> int:
             text=True,
             start_new_session=True,
         )
+        rec_err: list[str] = []
         try:
-            time.sleep(1.0)  # the recorder is listening before the first command
-            if rec.poll() is not None:
-                raise DemoError(
-                    f"ieha-ctl record exited: {(rec.stderr.read().strip().splitlines() or ['?'])[-1]}"
-                )
-            results = {}
+            _await_line(rec, rec_err, "recording to", "ieha-ctl record")
             for name, traj in (("step", "step:0.005"), ("sine", "sine:0.003:0.5")):
                 print(f"ieha-emu demo: ieha-ctl track --trajectory {traj} --duration {secs:g}", flush=True)
-                p = _run(
-                    [
-                        *ctl,
-                        "track",
-                        *bargs,
-                        "--node",
-                        "1",
-                        "--trajectory",
-                        traj,
-                        "--duration",
-                        str(secs),
-                        "--json",
-                    ],
-                    f"ieha-ctl track ({name})",
-                    120 + 4 * secs,
-                )
-                results[name] = _json(p, f"ieha-ctl track ({name})")
+                cmd = [*ctl, "track", *bargs, "--node", "1", "--trajectory", traj, "--duration", str(secs)]
+                what = f"ieha-ctl track ({name})"
+                try:
+                    p = _run([*cmd, "--json"], what, 120 + 4 * secs)
+                except DemoError as e:
+                    if "COMMAND_TIMEOUT" not in str(e):
+                        raise
+                    # the controller went silent for longer than the watchdog: the machine stalled it
+                    stalled = f"{what} ended in FAULT COMMAND_TIMEOUT"
+                    break
+                results[name] = _json(p, what)
             time.sleep(0.2)
         finally:
             for line in emu_log.getvalue().splitlines():
@@ -144,11 +168,16 @@ def _demo(args: argparse.Namespace) -> int:
             if rec.poll() is None:
                 rec.send_signal(signal.SIGINT)
             try:
-                rec.communicate(timeout=20)
+                rec.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 rec.kill()
-                rec.communicate()
+                rec.wait()
     emu_metrics = emu.metrics()
+    if stalled is not None:
+        summary = {"verdict": {"representative": False, "reasons": [_stall_reason(stalled)]}}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"ieha-emu demo: NOT MEANINGFUL: {_stall_reason(stalled)}", file=sys.stderr)
+        return EXIT_NOT_REPRESENTATIVE
     (out / "emulator-metrics.json").write_text(json.dumps(emu_metrics, indent=2, default=str) + "\n")
     if not trace.exists():
         raise DemoError(f"ieha-ctl record wrote no {trace}")
@@ -158,21 +187,134 @@ def _demo(args: argparse.Namespace) -> int:
     )
     jitter = _json(pj, "ieha-ctl jitter")
     summary = _summary(results, emu_metrics, jitter)
+    code, verdict_lines = verdict(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    for line in _lines(summary, out):
+    for line in _lines(summary, out) + verdict_lines:
         print(line)
-    return 0
+    if code:
+        print(f"ieha-emu demo: {verdict_lines[-1].strip()}", file=sys.stderr)
+    return code
+
+
+def _await_line(p: subprocess.Popen, lines: list[str], marker: str, what: str) -> None:
+    """Wait until ``p`` prints a stderr line containing ``marker`` (its readiness line), at most
+    READY_TIMEOUT; the rest of its stderr keeps being read into ``lines`` (never a full pipe)."""
+    seen = threading.Event()
+
+    def pump() -> None:
+        assert p.stderr is not None
+        for line in p.stderr:
+            lines.append(line.rstrip("\n"))
+            if marker in line:
+                seen.set()
+
+    threading.Thread(target=pump, name=f"{what} stderr", daemon=True).start()
+    t_end = time.monotonic() + READY_TIMEOUT
+    while not seen.wait(0.05):
+        if p.poll() is not None:
+            time.sleep(0.1)  # the last lines
+            raise DemoError(f"{what} exited: {(lines or ['(no message)'])[-1]}")
+        if time.monotonic() > t_end:
+            raise DemoError(f"{what} did not start within {READY_TIMEOUT:g} s (READY_TIMEOUT)")
+
+
+def _stall_reason(what: str) -> str:
+    return (
+        f"{what}: the controller was stalled longer than the 100 ms watchdog; the machine is too busy "
+        "to hold a 1 kHz loop — results not meaningful"
+    )
+
+
+def _share(part: Any, whole: Any) -> float:
+    return float(part) / float(whole) if isinstance(part, int | float) and whole else 0.0
+
+
+def verdict(s: dict[str, Any]) -> tuple[int, list[str]]:
+    """(exit code, printed lines) of a summary: first whether the machine held the loops, then ``EXPECT``.
+
+    Adds ``s["verdict"]`` = {representative, passed, reasons, checks}.
+    """
+    e, tr = s["emulator"], s["tracking"]
+    reasons = []
+    skipped = _share(e.get("overruns"), e.get("slots"))
+    if skipped > MAX_SKIPPED_SHARE:
+        reasons.append(
+            f"the machine could not hold 1 kHz: {100 * skipped:.0f} % of the emulator's slots skipped "
+            f"({e['overruns']} of {e['slots']})"
+        )
+    for name, r in tr.items():
+        ctl = _share(r.get("skipped_ticks"), (r.get("ticks") or 0) + (r.get("skipped_ticks") or 0))
+        if ctl > MAX_SKIPPED_SHARE:
+            reasons.append(f"the controller ({name}) skipped {100 * ctl:.0f} % of its 1 ms ticks")
+        got = r.get("feedback_frames")
+        missed = _share(
+            r.get("missed_feedback"), (r.get("missed_feedback") or 0) + got if got else r.get("ticks")
+        )
+        if missed > MAX_MISSED_SHARE:
+            reasons.append(f"the controller ({name}) missed {100 * missed:.0f} % of the feedback frames")
+    step, sine = tr.get("step", {}), tr.get("sine", {})
+    st = step.get("step") or {}
+    checks = [  # (what, measured, limit, shown as)
+        ("step settling time (2 %)", st.get("settling_time_s"), EXPECT["step_settling_s"], "s"),
+        ("step overshoot", st.get("overshoot_pct"), EXPECT["step_overshoot_pct"], "%"),
+        ("step final error", step.get("final_error_m"), EXPECT["step_final_error_m"], "m"),
+        (
+            "sine RMS error / amplitude",
+            _share(sine.get("rms_error_m"), SINE_AMPLITUDE) if "rms_error_m" in sine else None,
+            EXPECT["sine_rms_of_amplitude"],
+            "",
+        ),
+    ]
+
+    def fmt(v: Any, unit: str) -> str:
+        if not isinstance(v, int | float) or not math.isfinite(v):
+            return "n/a"
+        return {"s": f"{v * 1e3:.0f} ms", "%": f"{v:.1f} %", "m": f"{v * 1e3:.3f} mm"}.get(unit, f"{v:.3f}")
+
+    lines = ["", "Verdict (expectations of a representative run on this model):"]
+    failed = []
+    for what, v, limit, unit in checks:
+        ok = isinstance(v, int | float) and math.isfinite(v) and v <= limit
+        lines.append(f"  {'ok  ' if ok else 'FAIL'} {what}: {fmt(v, unit)} (expected ≤ {fmt(limit, unit)})")
+        if not ok:
+            failed.append(what)
+    lines.append(
+        f"  emulator slots skipped {100 * skipped:.1f} % (≤ {100 * MAX_SKIPPED_SHARE:.0f} % for a "
+        "representative run)"
+    )
+    s["verdict"] = {
+        "representative": not reasons,
+        "passed": not reasons and not failed,
+        "reasons": reasons,
+        "failed": failed,
+        "checks": {w: {"value": v, "limit": lim} for w, v, lim, _ in checks},
+    }
+    if reasons:
+        lines.append("  NOT MEANINGFUL: " + "; ".join(reasons) + " — results not meaningful")
+        return EXIT_NOT_REPRESENTATIVE, lines
+    if failed:
+        lines.append("  FAILED: " + ", ".join(failed) + " outside the expectations")
+        return EXIT_RUNTIME, lines
+    lines.append("  PASSED: the run was representative and met every expectation")
+    return 0, lines
 
 
 def _summary(results: dict[str, Any], m: dict[str, Any], jitter: dict[str, Any]) -> dict[str, Any]:
     bus = m["buses"][0] if m.get("buses") else {}
     return {
         "tracking": {
-            k: {f: r.get(f) for f in ("rms_error_m", "max_error_m", "final_error_m", "missed_feedback")}
+            k: {
+                **{f: r.get(f) for f in ("rms_error_m", "max_error_m", "final_error_m", "missed_feedback")},
+                "ticks": r.get("ticks"),
+                "feedback_frames": r.get("feedback_frames"),
+                "skipped_ticks": (r.get("loop") or {}).get("skipped_ticks"),
+                "step": (r.get("per_node") or {}).get("1", {}).get("step"),
+            }
             for k, r in results.items()
         },
         "emulator": {
             "ticks": m.get("ticks"),
+            "slots": m.get("slots"),
             "overruns": m.get("overruns"),
             "lateness_us": m.get("lateness_us"),
             "period_error_us": m.get("period_error_us"),
@@ -200,7 +342,8 @@ def _lines(s: dict[str, Any], out: Path) -> list[str]:
         )
     lat, per = e["lateness_us"], e["period_error_us"]
     lines.append(
-        f"  emulator loop: {e['ticks']} ticks, {e['overruns']} overruns; wake lateness p50 {us(lat, 'p50')}"
+        f"  emulator loop: {e['ticks']} ticks, {e['overruns']} of {e['slots']} slots skipped; wake lateness "
+        f"p50 {us(lat, 'p50')}"
         f" p99 {us(lat, 'p99')} max {us(lat, 'max')}; period error p99 {us(per, 'p99')}"
     )
     load = e["bus_load_pct"]
