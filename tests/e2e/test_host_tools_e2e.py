@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 
 import pytest
 
@@ -14,6 +15,27 @@ pytestmark = pytest.mark.e2e
 # The shared CI machine can stall a process (controller or emulator) for a long time: a watchdog of 1 s
 # keeps a free-running test about tracking, not about the VM's scheduler.
 LENIENT_FIRMWARE = "watchdog_timeout = 1.0\n"
+# Lock-step: the device only ticks on our SYNC, so waiting longer never changes a result; a loaded machine
+# can stall either process for seconds, which must not count as a missed feedback (a hang guard only).
+LOCKSTEP_FEEDBACK_TIMEOUT = "60"
+# A free-running (realtime) run is judged only if the machine held the 1 kHz loops on both sides.
+MAX_SKIPPED_SHARE = 0.05
+
+
+def realtime_or_skip(emu_metrics, track_result):
+    """Skip with the measured reason when the run was not realtime; return nothing otherwise."""
+    m = json.loads(emu_metrics.read_text())
+    emu = m["overruns"] / max(1, m["slots"])
+    lp = track_result["loop"]
+    ctl = lp["skipped_ticks"] / max(1, track_result["ticks"] + lp["skipped_ticks"])
+    got = track_result["feedback_frames"]
+    missed = track_result["missed_feedback"] / max(1, got + track_result["missed_feedback"])
+    if max(emu, ctl, missed) > MAX_SKIPPED_SHARE:
+        pytest.skip(
+            f"the machine could not hold 1 kHz: emulator skipped {m['overruns']} of {m['slots']} slots, "
+            f"the controller {lp['skipped_ticks']} ticks, {track_result['missed_feedback']} feedback frames "
+            f"missed (> {100 * MAX_SKIPPED_SHARE:.0f} %): tracking accuracy not meaningful"
+        )
 
 
 def _lockstep_run(
@@ -24,7 +46,18 @@ def _lockstep_run(
     rec = procs.recorder(bus, trace, name=f"rec-{name}") if record else None
     emu = procs.emulator(bus, "--mode", "lockstep", *emu_args, name=f"emu-{name}")
     result = run_ctl_json(
-        "track", *bus, "--sync", "--duration", duration, "--trajectory", trajectory, "--timeout", "60", "-q"
+        "track",
+        *bus,
+        "--sync",
+        "--duration",
+        duration,
+        "--trajectory",
+        trajectory,
+        "--timeout",
+        "60",
+        "--feedback-timeout",
+        LOCKSTEP_FEEDBACK_TIMEOUT,
+        "-q",
     )
     procs.stop(emu)
     if rec is not None:
@@ -35,7 +68,8 @@ def _lockstep_run(
 def test_track_free_running(procs, bus, tmp_path, run_ctl_json):
     fw = tmp_path / "fw.toml"
     fw.write_text(LENIENT_FIRMWARE)
-    procs.emulator(bus, "--nodes", "1-2", "--firmware-params", str(fw))
+    metrics = tmp_path / "emu.json"
+    emu = procs.emulator(bus, "--nodes", "1-2", "--firmware-params", str(fw), "--metrics", str(metrics))
     r = run_ctl_json(
         "track",
         *bus,
@@ -51,18 +85,19 @@ def test_track_free_running(procs, bus, tmp_path, run_ctl_json):
         "60",
         "-q",
     )
+    procs.stop(emu)
+    # what holds at any load: every slot run or skipped (counted), clean E2E, devices left DISABLED
     assert r["ok"] and r["mode"] == "free-running" and r["nodes"] == [1, 2]
     assert r["ticks"] + r["loop"]["skipped_ticks"] == 3000
     assert r["e2e_rejections"]["total"] == 0
-    # the 2 mm step settles in ~0.3 s of device time; a realtime emulator on a loaded machine skips slots
-    # (device time then runs slower than the wall clock), so the run is long enough for that too
-    assert r["per_node"]["1"]["final_error_m"] < 50e-6
-    # a sine of 1 mm amplitude: not moving at all would be 0.71 mm RMS; realtime on a loaded machine
-    # (skipped slots on both sides) costs accuracy, so this checks that it tracks, not how well
-    assert r["per_node"]["2"]["rms_error_m"] < 0.5e-3
     assert all(p["final_state"] == "DISABLED" for p in r["per_node"].values())
     for key in ("rms_error_m", "max_error_m", "final_error_m", "missed_feedback"):
         assert key in r
+    realtime_or_skip(metrics, r)
+    # the 2 mm step settles in ~0.3 s of device time
+    assert r["per_node"]["1"]["final_error_m"] < 50e-6
+    # a sine of 1 mm amplitude: not moving at all would be 0.71 mm RMS
+    assert r["per_node"]["2"]["rms_error_m"] < 0.2e-3
 
 
 def test_track_sync_is_deterministic(procs, bus, tmp_path, run_ctl_json):
@@ -74,6 +109,28 @@ def test_track_sync_is_deterministic(procs, bus, tmp_path, run_ctl_json):
     fb1 = [bytes(m.data) for m in traces.load(t1).frames if m.arbitration_id == 0x181]
     fb2 = [bytes(m.data) for m in traces.load(t2).frames if m.arbitration_id == 0x181]
     assert len(fb1) > 400 and fb1 == fb2  # bit-identical feedback of two independent closed-loop runs
+
+
+def test_track_waits_for_a_device_that_starts_later(procs, bus, tmp_path):
+    """A controller started first waits, saying so, and runs once the device answers (no fixed delay)."""
+    ctl = procs.start(
+        "ctl",
+        [sys.executable, "-m", "host_tools.cli", "track", *bus, "--sync", "--duration", "0.2",
+         "--timeout", "300", "--feedback-timeout", LOCKSTEP_FEEDBACK_TIMEOUT, "--json"],
+        ready="waiting for node 1 on udp_multicast",
+    )  # fmt: skip
+    procs.emulator(bus, "--mode", "lockstep")
+    assert ctl.wait(300) == 0, (tmp_path / "ctl.err").read_text()[-2000:]
+    r = json.loads((tmp_path / "ctl.out").read_text())
+    assert r["ok"] and r["ticks"] == 200 and r["missed_feedback"] == 0
+    assert "giving up after 300 s" in (tmp_path / "ctl.err").read_text()
+
+
+def test_track_says_no_feedback_for_an_absent_device(bus, run_ctl):
+    r = run_ctl("track", *bus, "--duration", "0.1", "--timeout", "4", check=1)
+    err = r.stderr.strip().splitlines()
+    assert "waiting for node 1 on" in r.stderr
+    assert "no feedback from node 1 on udp_multicast" in err[-1] and "within 4 s" in err[-1]
 
 
 def test_record_verify_bit_exact_and_model_change(procs, bus, tmp_path, run_ctl, run_ctl_json):
