@@ -47,6 +47,7 @@ EXPECT = {
     "step_final_error_m": 0.05e-3,
     "sine_rms_of_amplitude": 0.05,  # RMS error / sine amplitude
 }
+TRAJECTORIES = (("step", "step:0.005"), ("sine", "sine:0.003:0.5"))
 SINE_AMPLITUDE = 0.003
 # Beyond these the run says more about the machine than about the model.
 MAX_SKIPPED_SHARE = 0.05  # emulator slots skipped (overruns / slots), or controller ticks skipped
@@ -148,7 +149,7 @@ def _demo(args: argparse.Namespace) -> int:
         rec_err: list[str] = []
         try:
             _await_line(rec, rec_err, "recording to", "ieha-ctl record")
-            for name, traj in (("step", "step:0.005"), ("sine", "sine:0.003:0.5")):
+            for name, traj in TRAJECTORIES:
                 print(f"ieha-emu demo: ieha-ctl track --trajectory {traj} --duration {secs:g}", flush=True)
                 cmd = [*ctl, "track", *bargs, "--node", "1", "--trajectory", traj, "--duration", str(secs)]
                 what = f"ieha-ctl track ({name})"
@@ -181,7 +182,10 @@ def _demo(args: argparse.Namespace) -> int:
     (out / "emulator-metrics.json").write_text(json.dumps(emu_metrics, indent=2, default=str) + "\n")
     if not trace.exists():
         raise DemoError(f"ieha-ctl record wrote no {trace}")
-    _run([*ctl, "plot", str(trace), "-o", str(out / "signals.png"), "--node", "1"], "ieha-ctl plot", 300)
+    refs = [a for _, traj in TRAJECTORIES for a in ("--reference", traj)]
+    _run(
+        [*ctl, "plot", str(trace), "-o", str(out / "signals.png"), "--node", "1", *refs], "ieha-ctl plot", 300
+    )
     pj = _run(
         [*ctl, "jitter", str(trace), "--plot", str(out / "jitter.png"), "--json"], "ieha-ctl jitter", 300
     )

@@ -211,6 +211,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("--start", type=_nonneg_float, help="start of the window [s from trace start]")
     pl.add_argument("--end", type=_pos_float, help="end of the window [s from trace start]")
+    pl.add_argument(
+        "--reference",
+        action="append",
+        metavar="TRAJECTORY",
+        help="Y* of each run of SPOOL_POSITION commands, in order (a track --trajectory spec; "
+        "default: the one a track --log header records)",
+    )
     _common(pl)
 
     i = sub.add_parser("identify", help="fit model parameters to a recorded trace (least squares)")
@@ -533,7 +540,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
     trace = _load_trace(args.file)
     try:
         result = plot.plot_trace(
-            trace, args.output, node=args.node, signals=args.signals, start=args.start, end=args.end
+            trace,
+            args.output,
+            node=args.node,
+            signals=args.signals,
+            start=args.start,
+            end=args.end,
+            references=args.reference,
         )
     except plot.PlotError as e:
         raise UsageError(str(e)) from None

@@ -463,8 +463,11 @@ def format_report(r: dict[str, Any]) -> str:
         f"{'ID':<18}{'count':>7}{'T_us':>7}{'mean':>8}{'std':>7}{'p50':>7}{'p99':>7}{'p99.9':>7}"
         f"{'maxdev':>8}{'late99':>8}{'lateMax':>8}{'loc99':>8}{'miss':>6}{'gaps':>6}{'lost':>6}"
     )
-    lines += ["period and lateness per ID [µs] (late: against the whole trace's tick clock; loc: against the "
-              "local envelope)", hdr]
+    lines += [
+        "period and lateness per ID [µs] (late: against the whole trace's tick clock; loc: against the "
+        "local envelope)",
+        hdr,
+    ]
     for name, b in r["ids"].items():
         if "period" not in b:
             lines.append(f"{name:<18}{b['count']:>7}" + ("  (event-driven)" if b.get("event_driven") else ""))
@@ -506,47 +509,9 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot(r: dict[str, Any], frames: list[can.Message], out: str | Path, max_ids: int = 6) -> Path:
-    """Period histogram, latency CDF and bus-load timeline in one PNG (matplotlib Agg, headless)."""
-    import matplotlib
+def plot(r: dict[str, Any], frames: list[can.Message], out: str | Path) -> Path:
+    """One panel per function on its own cycle time, latency CDF, Feedback lateness, bus load
+    (:mod:`host_tools.jitter_plot`)."""
+    from .jitter_plot import plot as _plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t_all = np.fromiter((m.timestamp for m in frames), dtype=float, count=len(frames))
-    ids_arr = np.fromiter((m.arbitration_id for m in frames), dtype=np.int64, count=len(frames))
-    fig, axes = plt.subplots(3, 1, figsize=(9, 10))
-    ax = axes[0]
-    periodic = [(name, b) for name, b in r["ids"].items() if "period" in b]
-    periodic.sort(key=lambda nb: -nb[1]["count"])
-    for name, b in periodic[:max_ids]:
-        fid = int(b["id"], 16)
-        d = np.diff(np.sort(t_all[ids_arr == fid])) * 1e6
-        ax.hist(d, bins=200, histtype="step", label=name, log=True)
-    ax.set_xlabel("period [µs]")
-    ax.set_ylabel("frames")
-    ax.set_title("period histogram")
-    if periodic:
-        ax.legend(fontsize=8)
-    ax = axes[1]
-    lat = np.sort(np.asarray(r["latency"].get("_samples", np.zeros(0)))) * 1e6
-    if lat.size:
-        ax.plot(lat, np.arange(1, lat.size + 1) / lat.size)
-    ax.set_xlabel("command → feedback latency [µs]")
-    ax.set_ylabel("CDF")
-    ax.set_title(f"latency CDF ({r['latency']['mode']})")
-    ax.grid(True, alpha=0.3)
-    ax = axes[2]
-    bl = r["bus_load"]
-    tl = np.asarray(bl["_timeline"]) * 100
-    ax.plot(np.arange(tl.size) * bl["window_s"], tl)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("bus load [%]")
-    ax.set_title(f"bus load at {bl['bitrate'] / 1e3:.0f} kbit/s, {bl['window_s'] * 1e3:.0f} ms windows")
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _plot(r, frames, out)

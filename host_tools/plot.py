@@ -7,6 +7,13 @@ is not on the bus (left out rather than guessed from Ẏ, which would hide compr
 Time axis: a lockstep trace (SYNC frames present) is plotted in device time, tick × period (1 ms), since
 its wall-clock timestamps only say how fast the two processes exchanged frames; other traces use their
 timestamps. Values are decoded to SI and shown in engineering units (mm, mm/s, bar, A).
+
+Lines break where a signal has no data (an interval over ``GAP_FACTOR`` × its median interval: a pause
+between runs, lost frames) instead of drawing a straight line across. The reference Y* is not on the bus:
+with ``references`` (trajectory specs, one per run of SPOOL_POSITION commands in the trace, in order; by
+default the ``trajectories`` a ``track --log`` trace header records) it is rebuilt as ``track`` made it —
+relative to the position at the run's first command — and drawn beside Y, with the step metrics of a step
+(settling time, overshoot; :mod:`host_tools.response`) in its legend.
 """
 
 from __future__ import annotations
@@ -18,7 +25,11 @@ from typing import Any
 import numpy as np
 
 from . import protocol
+from .response import step_metrics
 from .traces import Trace
+
+GAP_FACTOR = 10.0
+MODE_SPOOL = 1
 
 DISPLAY = {  # signal -> (factor SI->display, unit)
     "Position": (1e3, "mm"), "Velocity": (1e3, "mm/s"),
@@ -82,6 +93,8 @@ def series(
         for s, v in d.signals.items():
             if s in ("CRC", "Counter", "Tick", "FaultReset"):
                 continue
+            if c[0] == "Command" and s == "Mode":
+                data["CommandMode"].append((t, float(v)))
             if c[0] == "Command" and s not in ("SpoolPositionSetpoint", "CoilCurrentSetpoint", "Mode"):
                 continue
             if c[0] == "Heartbeat" and s == "State":
@@ -94,6 +107,60 @@ def series(
     return node, out, "device time [s] (tick × 1 ms)" if lockstep else "time [s]"
 
 
+def break_gaps(t: np.ndarray, v: np.ndarray, factor: float = GAP_FACTOR) -> tuple[np.ndarray, np.ndarray]:
+    """(t, v) with a NaN inserted wherever the interval exceeds ``factor`` × the median interval."""
+    if len(t) < 3:
+        return t, v
+    d = np.diff(t)
+    med = float(np.median(d))
+    at = np.flatnonzero(d > factor * med) + 1 if med > 0 else np.zeros(0, dtype=np.int64)
+    if at.size == 0:
+        return t, v
+    return np.insert(t, at, np.nan), np.insert(v.astype(float), at, np.nan)
+
+
+def reference(
+    data: dict[str, tuple[np.ndarray, np.ndarray]], specs: list[str]
+) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """Y* (t, m, NaN between runs) from the runs of SPOOL_POSITION commands, and one legend note per step."""
+    from .trajectories import Step, TrajectoryError, parse
+
+    if "CommandMode" not in data or "Position" not in data or not specs:
+        return None
+    tm, mode = data["CommandMode"]
+    on = mode == MODE_SPOOL
+    starts = np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
+    ends = np.flatnonzero(on & ~np.concatenate([on[1:], [False]]))
+    ty, y = data["Position"]
+    t_out: list[np.ndarray] = []
+    y_out: list[np.ndarray] = []
+    notes: list[str] = []
+    for i0, i1, spec in zip(starts, ends, specs, strict=False):
+        try:
+            traj = parse(spec, duration=float(tm[i1] - tm[i0]))
+        except TrajectoryError as e:
+            raise PlotError(f"--reference: {e}") from None
+        t0, t1 = float(tm[i0]), float(tm[i1])
+        before = np.flatnonzero(ty <= t0)
+        origin = float(y[before[-1]] if before.size else y[0])
+        sel = (ty >= t0) & (ty <= t1)
+        t_seg = ty[sel]
+        ref = origin + traj.position(t_seg - t0)
+        t_out += [t_seg, np.array([np.nan])]
+        y_out += [ref, np.array([np.nan])]
+        if isinstance(traj, Step):
+            m = step_metrics(t_seg, y[sel], origin + traj.amplitude, traj.amplitude, t0 + traj.t0)
+            settle = m["settling_time_s"]
+            notes.append(
+                f"{spec}: settling (2 %) "
+                + (f"{settle * 1e3:.0f} ms" if np.isfinite(settle) else "not within the run")
+                + f", overshoot {m['overshoot_pct']:.1f} %, final error {m['final_error_m'] * 1e6:.0f} µm"
+            )
+    if not t_out:
+        return None
+    return np.concatenate(t_out), np.concatenate(y_out), notes
+
+
 def plot_trace(
     trace: Trace,
     output: str | Path,
@@ -101,6 +168,7 @@ def plot_trace(
     signals: list[str] | None = None,
     start: float | None = None,
     end: float | None = None,
+    references: list[str] | None = None,
 ) -> dict[str, Any]:
     import matplotlib
 
@@ -108,6 +176,11 @@ def plot_trace(
     import matplotlib.pyplot as plt
 
     node, data, xlabel = series(trace, node)
+    if references is None:
+        recorded = (getattr(trace.header, "extra", None) or {}).get("trajectories") or {}
+        references = [recorded[str(node)]] if str(node) in recorded else []
+    ref = reference(data, references)
+    data.pop("CommandMode", None)
     if signals:
         unknown = [s for s in signals if s not in data]
         if unknown:
@@ -132,13 +205,22 @@ def plot_trace(
                 sel &= t <= end
             f, unit = DISPLAY.get(s, (1.0, ""))
             units.add(unit)
-            ax.plot(
-                t[sel], v[sel] * f, label=LABELS.get(s, s), drawstyle="steps-post" if s == "Mode" else None
-            )
+            tg, vg = break_gaps(t[sel], v[sel])
+            ax.plot(tg, vg * f, label=LABELS.get(s, s), drawstyle="steps-post" if s == "Mode" else None)
+        if "Position" in sigs and ref is not None:
+            tr_, yr, notes = ref
+            keep = np.ones(len(tr_), dtype=bool)  # NaN separators compare False: kept
+            if start is not None:
+                keep &= ~(tr_ < start)
+            if end is not None:
+                keep &= ~(tr_ > end)
+            ax.plot(tr_[keep], yr[keep] * 1e3, "--", color="k", lw=1, label="Y* (reference)")
+            for note in notes:
+                ax.plot([], [], " ", label=note)
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(", ".join(sorted(u for u in units if u)) or "-")
         ax.grid(True, alpha=0.3)
-        if len(sigs) > 1:
+        if len(ax.get_legend_handles_labels()[0]) > 1:
             ax.legend(fontsize=8, loc="best")
     axes[-1, 0].set_xlabel(xlabel)
     fig.suptitle(f"{trace.path.name}: node {node}", fontsize=10)
@@ -152,4 +234,6 @@ def plot_trace(
         "node": node,
         "signals": [s for _, sig in panels for s in sig],
         "samples": {s: len(data[s][0]) for _, sig in panels for s in sig},
+        "reference": references if ref is not None else [],
+        "step": ref[2] if ref is not None else [],
     }
