@@ -21,6 +21,9 @@ import pytest
 
 _groups = itertools.count(1)
 ROOT = Path(__file__).resolve().parents[2]
+# A hang guard for a process's readiness line, not a performance limit: a cold numba cache compiles the
+# model kernels before the emulator's banner (~0.5-1 min, longer on a loaded machine).
+READY_TIMEOUT = 600.0
 
 
 def _free_udp_port() -> int:
@@ -50,7 +53,7 @@ class Procs:
         self.tmp = tmp
         self.started: list[tuple[subprocess.Popen, Path]] = []
 
-    def start(self, name: str, argv: list[str], ready: str | None = None, timeout: float = 90.0):
+    def start(self, name: str, argv: list[str], ready: str | None = None, timeout: float = READY_TIMEOUT):
         """Start a process; with ``ready``, wait until that text appears on its stderr."""
         err = self.tmp / f"{name}.err"
         out = self.tmp / f"{name}.out"
