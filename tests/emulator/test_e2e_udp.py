@@ -220,7 +220,10 @@ def test_garbage_on_the_bus_does_not_disturb_a_closed_loop(procs, udp_bus_args, 
         fuzzer.start()
         n_fb = 0
         t_end = time.monotonic() + 2.5
-        while time.monotonic() < t_end:
+        # run for 2.5 s *and* until enough happened (a loaded machine slows the fuzzer and the device's
+        # clock): 400 junk frames, 1 s of device feedback after the step; the guard only catches a hang
+        t_guard = time.monotonic() + 300
+        while (time.monotonic() < t_end or sent[0] < 400 or n_fb < 1200) and time.monotonic() < t_guard:
             try:
                 m = bus.recv(0.05)
             except can.CanOperationError:  # the controller's socket gets the garbage datagrams too
