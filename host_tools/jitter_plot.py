@@ -66,11 +66,13 @@ def _period_panel(ax, r: dict[str, Any], t_all: np.ndarray, ids_arr: np.ndarray,
         transform=ax.transAxes,
         bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8},
     )
+    if not notes:
+        notes.append(f"no gaps > {GAP_CYCLES} T")
     if len(shown) > 1:
         ax.legend(fontsize=7, loc="center right")
     else:
         notes.insert(0, f"node {shown[0][0].split('_N')[-1]}")
-    ax.texts[-1].set_text("\n".join(notes) if notes else f"no gaps > {GAP_CYCLES} T")
+    ax.texts[-1].set_text("\n".join(notes))
     ax.grid(True, alpha=0.3)
 
 
