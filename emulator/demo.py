@@ -174,12 +174,14 @@ def _demo(args: argparse.Namespace) -> int:
                 rec.kill()
                 rec.wait()
     emu_metrics = emu.metrics()
-    if stalled is not None:
-        summary = {"verdict": {"representative": False, "reasons": [_stall_reason(stalled)]}}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        print(f"ieha-emu demo: NOT MEANINGFUL: {_stall_reason(stalled)}", file=sys.stderr)
-        return EXIT_NOT_REPRESENTATIVE
     (out / "emulator-metrics.json").write_text(json.dumps(emu_metrics, indent=2, default=str) + "\n")
+    if stalled is not None:
+        skipped = _share(emu_metrics.get("overruns"), emu_metrics.get("slots"))
+        reason = f"{_stall_reason(stalled)} (emulator slots skipped meanwhile: {100 * skipped:.0f} %)"
+        summary = {"verdict": {"representative": False, "reasons": [reason]}}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"ieha-emu demo: NOT MEANINGFUL: {reason}", file=sys.stderr)
+        return EXIT_NOT_REPRESENTATIVE
     if not trace.exists():
         raise DemoError(f"ieha-ctl record wrote no {trace}")
     refs = [a for _, traj in TRAJECTORIES for a in ("--reference", traj)]
