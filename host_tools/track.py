@@ -202,8 +202,7 @@ class Controller:
                 raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
             if msg is not None:
                 self._handle(msg)
-        # the deadline can pass while *this* process was descheduled, with the answer already queued:
-        # read what is there before calling anything missed
+        # the deadline can pass while *this* process was stalled, the answer queued: read it before "missed"
         while not all(link.got_tick for link in self.links.values()):
             try:
                 msg = self.bus.recv(0.0)
@@ -321,10 +320,10 @@ class Controller:
             now = time.monotonic()
             if now >= next_report and self.cfg.on_wait is not None:
                 waiting = silent or booting or list(self.cfg.nodes)
-                what = "to leave BOOT" if not silent and booting else ""
+                what = " to leave BOOT" if not silent and booting else ""
                 self.cfg.on_wait(
-                    f"waiting for node{'s' if len(waiting) > 1 else ''} {', '.join(map(str, waiting))} "
-                    f"on {self.bus_name}{' ' + what if what else ''}… ({now - t0:.0f} s; giving up after "
+                    f"waiting for node{'s' * (len(waiting) > 1)} {', '.join(map(str, waiting))} on "
+                    f"{self.bus_name}{what}… ({now - t0:.0f} s; giving up after "
                     f"{self.cfg.connect_timeout:g} s, --timeout)"
                 )
                 next_report = now + WAIT_REPORT_S
@@ -574,13 +573,9 @@ def format_result(r: dict[str, Any]) -> str:
             f"{p['saturated_fraction'] * 100:.1f} %  state {p['final_state']}"
         )
         if "step" in p:
-            st = p["step"]
-            settle = st["settling_time_s"]
-            lines.append(
-                f"          step: settling (2 %) "
-                f"{f'{settle * 1e3:.0f} ms' if math.isfinite(settle) else 'not within the run'}, "
-                f"overshoot {st['overshoot_pct']:.1f} %"
-            )
+            st, settle = p["step"], p["step"]["settling_time_s"]
+            shown = f"{settle * 1e3:.0f} ms" if math.isfinite(settle) else "not within the run"
+            lines.append(f"          step: settling (2 %) {shown}, overshoot {st['overshoot_pct']:.1f} %")
     lp = r["loop"]
     c = lp["compute_s"]
     if "round_trip_s" in lp:
