@@ -111,3 +111,16 @@ def test_fault_during_the_run(fake_device, ctl_bus):
 def test_no_device_names_node_and_bus(ctl_bus, sync):
     with pytest.raises(track.TrackError, match=r"no feedback from nodes 3, 4 on my-bus within 0.3 s"):
         track.run(ctl_bus, _cfg((3, 4), duration=0.1, sync=sync, connect_timeout=0.3), "my-bus")
+
+
+def test_sync_reads_a_queued_feedback_when_its_own_wait_was_cut_short(fake_device, ctl_bus):
+    # a stalled controller wakes after its deadline with the answer already in its socket: not missed
+    import time
+
+    fake_device(lockstep=True)
+    ctl = track.Controller(ctl_bus, _cfg(sync=True), "virtual")
+    ctl.send_sync()
+    t_guard = time.monotonic() + 60  # hang guard only
+    while ctl_bus.queue.qsize() == 0 and time.monotonic() < t_guard:
+        time.sleep(0.001)  # the device answers while we "stall"
+    assert ctl.wait_feedback_tick(0.0) == []
