@@ -49,9 +49,12 @@ EXPECT = {
 }
 TRAJECTORIES = (("step", "step:0.005"), ("sine", "sine:0.003:0.5"))
 SINE_AMPLITUDE = 0.003
-# Beyond these the run says more about the machine than about the model.
-MAX_SKIPPED_SHARE = 0.05  # emulator slots skipped (overruns / slots), or controller ticks skipped
-MAX_MISSED_SHARE = 0.05  # feedback frames missed by the controller / ticks
+# Beyond these the run says more about the machine than about the model. Measured on the shared 2-core
+# machine: with 16 % of the emulator's slots skipped (the count includes the start-up of the host tools)
+# and 7 % of the controller's ticks skipped / feedback missed, every expectation held with a wide margin;
+# with 58 % / 46 % the step took 1.27 s to settle.
+MAX_SKIPPED_SHARE = 0.20  # emulator slots skipped over the whole run (overruns / slots)
+MAX_CONTROLLER_SHARE = 0.10  # controller ticks skipped, or feedback frames missed, during a trajectory
 
 
 class DemoError(RuntimeError):
@@ -250,13 +253,13 @@ def verdict(s: dict[str, Any]) -> tuple[int, list[str]]:
         )
     for name, r in tr.items():
         ctl = _share(r.get("skipped_ticks"), (r.get("ticks") or 0) + (r.get("skipped_ticks") or 0))
-        if ctl > MAX_SKIPPED_SHARE:
+        if ctl > MAX_CONTROLLER_SHARE:
             reasons.append(f"the controller ({name}) skipped {100 * ctl:.0f} % of its 1 ms ticks")
         got = r.get("feedback_frames")
         missed = _share(
             r.get("missed_feedback"), (r.get("missed_feedback") or 0) + got if got else r.get("ticks")
         )
-        if missed > MAX_MISSED_SHARE:
+        if missed > MAX_CONTROLLER_SHARE:
             reasons.append(f"the controller ({name}) missed {100 * missed:.0f} % of the feedback frames")
     step, sine = tr.get("step", {}), tr.get("sine", {})
     st = step.get("step") or {}
