@@ -40,6 +40,9 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 GUEST_TESTS = "tests/vm/guest"
+#: The guest's pytest loads only these plugins (PYTEST_DISABLE_PLUGIN_AUTOLOAD): importing hypothesis and
+#: xdist under TCG costs half a minute and no guest test uses them.
+GUEST_PLUGINS = ("-p", "pytest_timeout", "-p", "emulator.pytest_plugin")
 
 #: Modules loaded by the initramfs, in dependency order after closure (computed from each module's .modinfo).
 #: virtio + 9p mount the host root; overlay makes it writable in RAM; can/vcan give real SocketCAN.
@@ -67,6 +70,7 @@ BUSYBOX_PACKAGE = "busybox-static"
 MARK_STAGE1 = "IEHA-VM: initramfs up"
 MARK_STAGE2 = "IEHA-VM: guest root up"
 MARK_EXIT = "IEHA-VM: pytest exit="
+MARK_PYTEST = "test session starts"  # pytest's first line: the guest's Python is up
 
 
 class HarnessUnavailable(RuntimeError):
@@ -90,6 +94,10 @@ class VMResult:
     accel: str
     wall_s: float
     timed_out: bool = False
+    #: seconds after QEMU's start at which each console marker (MARK_*) first appeared
+    marks: dict[str, float] = dataclasses.field(default_factory=dict)
+    #: host-side cache preparation before the boot (``prepare_caches``), in seconds
+    prep_s: float = 0.0
 
 
 # --------------------------------------------------------------------------------------------- preparation
@@ -105,7 +113,7 @@ def default_cache_dir() -> Path:
 
 
 def _log(msg: str) -> None:
-    print(f"[ieha-vm] {msg}", file=sys.stderr, flush=True)
+    print(msg if msg.startswith("[ieha-vm]") else f"[ieha-vm] {msg}", file=sys.stderr, flush=True)
 
 
 def _run(cmd: Sequence[str], **kw) -> subprocess.CompletedProcess:
@@ -330,6 +338,47 @@ def prepare(cache_dir: Path | None = None) -> Assets:
     return Assets(kver, vmlinuz, initramfs, busybox, qemu)
 
 
+# ------------------------------------------------------------------------------------------ compiled caches
+
+#: The project's source trees byte-compiled on the host before the boot (the guest never writes .pyc).
+PYC_TREES = ("dbc", "emulator", "firmware_model", "host_tools", "tests")
+#: numba keys cached machine code on the CPU name: one name for host and guest, whatever QEMU reports.
+NUMBA_CPU = "generic"
+
+
+def numba_cache_dir(cache: Path) -> Path:
+    """One numba cache per checkout (numba's cache index is keyed on the source path and its stamp)."""
+    key = hashlib.sha256(f"{REPO_ROOT}|{sys.version}".encode()).hexdigest()[:12]
+    return cache / f"numba-{key}"
+
+
+def prepare_caches(cache: Path, python: str = sys.executable,
+                   log: Callable[[str], None] = _log) -> tuple[dict[str, str], float]:
+    """Byte-compile the project and compile (or validate) the model's numba kernels on the host, into a
+    cache the guest reads through its read-only root share: a guest process then loads machine code
+    instead of compiling it under TCG (minutes). Returns the guest's extra environment and the seconds spent.
+    Failures are not fatal (the guest then compiles for itself, slowly) but are logged."""
+    t0 = time.monotonic()
+    trees = [t for t in PYC_TREES if (REPO_ROOT / t).is_dir()]
+    r = _run([python, "-m", "compileall", "-q", "-j", "0", *trees], cwd=REPO_ROOT, timeout=600)
+    if r.returncode != 0:
+        log(f"compileall failed (the guest compiles what it imports): {r.stdout[-300:]}{r.stderr[-300:]}")
+    ndir = numba_cache_dir(cache)
+    ndir.mkdir(parents=True, exist_ok=True)
+    (ndir / "repo").write_text(f"{REPO_ROOT}\n")
+    env = {"NUMBA_CACHE_DIR": str(ndir), "NUMBA_CPU_NAME": NUMBA_CPU}
+    r = _run([python, "-m", "tests.vm.warm"], cwd=REPO_ROOT, env={**os.environ, **env}, timeout=900)
+    if r.returncode != 0:
+        log(f"[ieha-vm] warming the numba cache failed: {r.stderr.strip()[-800:]}")
+    else:
+        log(f"[ieha-vm] host caches ready in {time.monotonic() - t0:.1f} s: {r.stdout.strip()}")
+    for old in cache.glob("numba-*"):  # caches of checkouts that are gone (CI's fresh clones)
+        repo = old / "repo"
+        if old != ndir and (not repo.exists() or not Path(repo.read_text().strip()).is_dir()):
+            shutil.rmtree(old, ignore_errors=True)
+    return env, time.monotonic() - t0
+
+
 # --------------------------------------------------------------------------------------------- running
 
 
@@ -402,6 +451,7 @@ def _boot(assets: Assets, command: str, env: dict[str, str], accel: str, timeout
         proc = subprocess.Popen(_qemu_cmd(assets, results, accel, console, memory_mb, smp),
                                 stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         pos, text, timed_out = 0, "", False
+        marks: dict[str, float] = {}
         try:
             while True:
                 done = proc.poll() is not None
@@ -411,6 +461,9 @@ def _boot(assets: Assets, command: str, env: dict[str, str], accel: str, timeout
                 pos += len(chunk.encode(errors="replace"))
                 if chunk:
                     text += chunk
+                    for mark in (MARK_STAGE1, MARK_STAGE2, MARK_PYTEST, MARK_EXIT):
+                        if mark not in marks and mark in text:
+                            marks[mark] = time.monotonic() - t0
                     if sink:
                         sink(chunk)
                 if done:
@@ -433,7 +486,7 @@ def _boot(assets: Assets, command: str, env: dict[str, str], accel: str, timeout
         rc = int(rc_file.read_text().strip()) if rc_file.exists() and rc_file.read_text().strip() else -1
         out_file = results / "output.txt"
         output = out_file.read_text(errors="replace") if out_file.exists() else ""
-    return VMResult(rc, output, text, accel, time.monotonic() - t0, timed_out)
+    return VMResult(rc, output, text, accel, time.monotonic() - t0, timed_out, marks)
 
 
 def guest_env() -> dict[str, str]:
@@ -443,9 +496,12 @@ def guest_env() -> dict[str, str]:
         "PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
         "HOME": "/tmp/home",
         "IEHA_VM_GUEST": "1",
+        "PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1",
         "PYTHONDONTWRITEBYTECODE": "1",
         "PYTHONUNBUFFERED": "1",
-        "NUMBA_CACHE_DIR": "/tmp/numba-cache",
+        "NUMBA_CACHE_DIR": "/tmp/numba-cache",  # prepare_caches points it at the host-prepared cache
+        "NUMBA_CPU_NAME": NUMBA_CPU,
+        "OPENBLAS_NUM_THREADS": "1",  # no BLAS thread pool in a process the guest tests fork (zygote.py)
         "MPLBACKEND": "Agg",
         "LANG": "C.UTF-8",
     }
@@ -458,11 +514,13 @@ def guest_env() -> dict[str, str]:
 def run(pytest_args: Sequence[str] = (GUEST_TESTS,), *, shell_cmd: str | None = None,
         accel: str | None = None, timeout: float = 900.0, kvm_probe_s: float = 20.0,
         memory_mb: int = 2048, smp: int = 2, cache_dir: Path | None = None,
-        sink: Callable[[str], None] | None = None, assets: Assets | None = None) -> VMResult:
+        sink: Callable[[str], None] | None = None, assets: Assets | None = None,
+        log: Callable[[str], None] = _log) -> VMResult:
     """Boot once, run ``pytest <pytest_args>`` (or ``shell_cmd``) in the guest on real vcan0/vcan1, power off.
 
     ``accel``: ``tcg`` (default, known to work here), ``kvm``, or ``auto`` (KVM if /dev/kvm is usable and the
     guest reaches its root within ``kvm_probe_s``; else TCG). Env ``IEHA_VM_ACCEL`` sets the default.
+    ``sink`` gets the serial console as it comes, ``log`` the harness's own progress lines.
     """
     assets = assets or prepare(cache_dir)
     accel = accel or os.environ.get("IEHA_VM_ACCEL", "tcg")
@@ -470,9 +528,20 @@ def run(pytest_args: Sequence[str] = (GUEST_TESTS,), *, shell_cmd: str | None = 
         raise ValueError(f"accel must be tcg, kvm or auto, not {accel!r}")
     python = shlex.quote(sys.executable)
     command = shell_cmd or " ".join(
-        [python, "-m", "pytest", "-p", "no:cacheprovider",
+        [python, "-m", "pytest", "-p", "no:cacheprovider", *GUEST_PLUGINS,
          "--basetemp=/tmp/pytest-tmp", *map(shlex.quote, pytest_args)])
     env = guest_env()
+    log("[ieha-vm] preparing the compiled caches on the host (.pyc, numba kernels)")
+    extra, prep_s = prepare_caches(cache_dir or default_cache_dir(), log=log)
+    env.update(extra)
+    res = _run_accel(assets, command, env, accel, timeout, kvm_probe_s, memory_mb, smp, sink)
+    res.prep_s = prep_s
+    return res
+
+
+def _run_accel(assets: Assets, command: str, env: dict[str, str], accel: str, timeout: float,
+               kvm_probe_s: float, memory_mb: int, smp: int,
+               sink: Callable[[str], None] | None) -> VMResult:
     if accel in ("auto", "kvm") and _kvm_usable():
         res = _boot(assets, command, env, "kvm", timeout, kvm_probe_s, memory_mb, smp, sink)
         if accel == "kvm" or not (res.timed_out and MARK_STAGE2 not in res.console):

@@ -2,15 +2,19 @@
 
 Skips with the reason where the harness cannot prepare (not root and no qemu, no package registry); under
 CI=true that is a failure instead, since CI must prove the SocketCAN path. The guest's pytest output and
-serial console are kept in out/vm/ for the CI log.
+serial console are kept in out/vm/ for the CI log, with the time split in out/vm/timing.json. While the
+guest runs (minutes), its progress (boot, each guest test as it starts and ends) goes to the terminal past
+pytest's capture, so ``./dev test`` shows it even with xdist workers.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import re
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -42,18 +46,72 @@ def _prepare() -> harness.Assets:
         pytest.skip(f"VM harness unavailable here: {e}")
 
 
+class Progress:
+    """Console sink: the guest's milestones and test names/results, one line each, on the real terminal."""
+
+    MILESTONES = (harness.MARK_STAGE1, harness.MARK_STAGE2, harness.MARK_PYTEST, harness.MARK_EXIT,
+                  "collected ", "[zygote]", "[ieha-vm]", "[guest]", "IEHA-VM-ERROR")
+    STARTED = re.compile(r"^(\S+::\S+)")
+    #: a test's result line (pytest -v) or pytest's closing line
+    RESULT = re.compile(r"::.*\b(PASSED|FAILED|ERROR|SKIPPED|XFAIL|XPASS)\b|^=+ .* in [\d.]+s")
+
+    def __init__(self, config: pytest.Config | None) -> None:
+        self.capman = config.pluginmanager.get_plugin("capturemanager") if config else None
+        self.t0 = time.monotonic()
+        self.buf = ""
+        self.started = ""
+
+    def say(self, text: str) -> None:
+        line = f"[vm {time.monotonic() - self.t0:5.0f} s] {text}\n"
+        if self.capman is not None:
+            with self.capman.global_and_fixture_disabled():
+                sys.stderr.write(line)
+                sys.stderr.flush()
+        else:
+            sys.stderr.write(line)
+
+    def __call__(self, chunk: str) -> None:
+        self.buf += chunk.replace("\r", "")
+        *lines, self.buf = self.buf.split("\n")
+        for line in lines:
+            if self.RESULT.search(line) or any(m in line for m in self.MILESTONES):
+                self.say(line.strip())
+        test = self.STARTED.match(self.buf)  # pytest -v names a test as it starts, its result follows
+        if test and test[1] != self.started:
+            self.started = test[1]
+            self.say(f"running {test[1]}")
+
+
+def split(res, wall_s: float) -> dict[str, float]:
+    """Where the guest's time went: host cache preparation, boot, the guest's Python start, the tests."""
+    m = res.marks
+    up = m.get(harness.MARK_STAGE2, float("nan"))
+    py = m.get(harness.MARK_PYTEST, float("nan"))
+    end = m.get(harness.MARK_EXIT, res.wall_s)
+    return {"host_caches_s": round(res.prep_s, 1), "boot_to_guest_root_s": round(up, 1),
+            "guest_pytest_start_s": round(py - up, 1), "guest_session_s": round(end - py, 1),
+            "qemu_wall_s": round(res.wall_s, 1), "total_s": round(wall_s, 1)}
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(2700)
-def test_guest_suite_on_real_vcan() -> None:
+def test_guest_suite_on_real_vcan(request: pytest.FixtureRequest) -> None:
     if os.environ.get("IEHA_VM_GUEST"):
         pytest.skip("already inside the VM guest")
+    t0 = time.monotonic()
     assets = _prepare()
+    progress = Progress(request.config)
+    progress.say(f"booting the QEMU guest (kernel {assets.kernel_version}) for {harness.GUEST_TESTS}")
     # one boot, every guest test in one pytest run; TCG is slow: generous per-test and whole-VM limits
-    res = harness.run([harness.GUEST_TESTS, "-v", "-rfEs", "--timeout=900"], assets=assets,
-                      timeout=float(os.environ.get("IEHA_VM_TIMEOUT", "2400")))
+    res = harness.run([harness.GUEST_TESTS, "-v", "-rfEs", "--durations=0", "--timeout=900"], assets=assets,
+                      timeout=float(os.environ.get("IEHA_VM_TIMEOUT", "2400")), sink=progress,
+                      log=progress.say)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "guest-pytest.txt").write_text(res.output)
     (OUT / "console.txt").write_text(res.console)
+    timing = split(res, time.monotonic() - t0)
+    (OUT / "timing.json").write_text(json.dumps(timing, indent=1) + "\n")
+    progress.say(f"time split: {timing}")
     print(res.output)
     summary = harness.summary_line(res.output)
     tail = "\n".join(res.console.splitlines()[-60:])

@@ -7,17 +7,33 @@ and the tests assert behaviour, never timing.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+
+def _load(name: str):
+    """A sibling module by path (the guest directory is no package; pytest imports it in importlib mode)."""
+    mod_name = f"ieha_vm_{name}"
+    if mod_name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(mod_name, Path(__file__).with_name(f"{name}.py"))
+        assert spec and spec.loader
+        sys.modules[mod_name] = mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    return sys.modules[mod_name]
+
+
+zygote = _load("zygote")
 
 VCAN = Path("/sys/class/net/vcan0")
 ROOT = Path(__file__).resolve().parents[3]
@@ -31,6 +47,33 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if here in Path(str(item.path)).parents:
             item.add_marker(pytest.mark.vm)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _warm_zygote(request: pytest.FixtureRequest) -> None:
+    """Import the project and load its kernels once, before the first CLI is forked (zygote.py)."""
+    if not VCAN.exists() or not zygote.enabled():
+        return
+    t0 = time.monotonic()
+    res = zygote.warm_up()
+    say(request.config, f"[zygote] project imported, kernels ready in {time.monotonic() - t0:.1f} s: {res}")
+
+
+def say(config: pytest.Config, line: str) -> None:
+    """One line on pytest's terminal (past the capture): the host test shows it as progress."""
+    capman = config.pluginmanager.get_plugin("capturemanager")
+    tr = config.pluginmanager.get_plugin("terminalreporter")
+    if capman is None or tr is None:
+        return
+    with capman.global_and_fixture_disabled():
+        tr.ensure_newline()
+        tr.write_line(line)
+
+
+@pytest.fixture
+def report(pytestconfig: pytest.Config):
+    """``report(text)``: a ``[guest]`` progress line on the terminal (e.g. how a race was resolved)."""
+    return lambda text: say(pytestconfig, f"[guest] {text}")
 
 
 @pytest.fixture(autouse=True)
@@ -50,7 +93,7 @@ class Proc:
         self.err = workdir / f"{name}.err"
         with self.out.open("wb") as o, self.err.open("wb") as e, \
                 (stdin.open("rb") if stdin else open(os.devnull, "rb")) as i:
-            self.popen = subprocess.Popen(self.cmd, stdout=o, stderr=e, stdin=i, cwd=workdir)
+            self.popen = zygote.popen(self.cmd, stdin=i, stdout=o, stderr=e, cwd=workdir)
 
     @property
     def stderr(self) -> str:

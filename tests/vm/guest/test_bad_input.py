@@ -6,6 +6,11 @@ Under QEMU TCG a Python reader drains a few hundred frames a second while ``cang
 thousands: a flood that never stops starves every Python socket (the kernel drops most frames, SYNCs
 included) and no loop can run. So the flood is a burst (``-n``) at full rate in the middle of the loop; frames
 the kernel drops for lack of buffer show as missed feedback, never as a crash or a lost loop.
+
+Which ends first, the burst or the 1000-tick loop, depends on the speeds of the machine and of TCG. So the
+test does not race them: if the loop gets to tick ~300 while the burst is still on, the controller is held
+(SIGSTOP, as a loaded machine would hold it; lock-step waits) until the burst is over, then resumed. The burst
+always falls inside the loop, and the loop always has hundreds of ticks left after it.
 """
 
 from __future__ import annotations
@@ -16,16 +21,19 @@ import time
 
 STEP_M = 0.005
 FEEDBACK_1 = "181#"
+#: of the loop's 1000 ticks: hold the controller here if the burst is still on (see the module docstring)
+HOLD_AT_FEEDBACK = 300
 
 
-def test_cangen_burst_while_the_loop_tracks(guest) -> None:
+def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
     cd = guest.listen("vcan0", guest.dir / "candump.log")
     emu = guest.emulator(["--mode", "lockstep", "--metrics", guest.dir / "emu.json"])
     # deterministic bad frames first: a Command of the wrong length, a Command with a bad CRC, a foreign ID
     for frame in ("201#0011", "201#FFFFFFFFFFFFFFFF", "7FF#DEADBEEF"):
         r = guest.run(["cansend", "vcan0", frame], f"cansend-{frame[:3]}", timeout=60)
         assert r.popen.returncode == 0, r.stderr
-    track = guest.spawn(["ieha-ctl", "track", "--sync", "--duration", "1.0", "--timeout", "240",
+    # --timeout: a held controller (below) sees no feedback while held, for as long as the burst lasts
+    track = guest.spawn(["ieha-ctl", "track", "--sync", "--duration", "1.0", "--timeout", "1800",
                          "--feedback-timeout", "3", "--no-progress", "--json"], "track")
 
     def feedbacks() -> int:
@@ -33,16 +41,28 @@ def test_cangen_burst_while_the_loop_tracks(guest) -> None:
 
     guest.wait_until("the loop to run (50 feedback frames)", lambda: feedbacks() >= 50, watch=[track, emu])
     # random IDs, lengths and payloads, no gap; -i: keep going when a queue is full (ENOBUFS)
-    flood = guest.run(["cangen", "vcan0", "-g", "0", "-I", "r", "-L", "r", "-D", "r", "-i", "-n", "20000"],
-                      "cangen", timeout=300)
+    flood = guest.spawn(["cangen", "vcan0", "-g", "0", "-I", "r", "-L", "r", "-D", "r", "-i", "-n", "20000"],
+                        "cangen")
+    held = []
+
+    def burst_over() -> bool:
+        if not held and flood.alive() and feedbacks() >= HOLD_AT_FEEDBACK:
+            track.popen.send_signal(signal.SIGSTOP)
+            held.append(feedbacks())
+        return not flood.alive()
+
+    guest.wait_until("the end of the burst", burst_over, watch=[emu, track])
+    if held:
+        track.popen.send_signal(signal.SIGCONT)
     assert flood.popen.returncode == 0, flood.stderr
-    assert track.alive(), "the loop ended before the burst was over: make --duration longer"
     n_fb = feedbacks()
+    report(f"cangen burst over at {n_fb} feedback frames; controller "
+           + (f"held from {held[0]} until then" if held else "not held"))
     track.wait()
     assert track.popen.returncode == 0, track.stderr[-3000:]
     res = track.json()
     assert res["ok"] and res["ticks"] == 1000
-    assert feedbacks() > n_fb  # the loop went on after the burst
+    assert feedbacks() > n_fb + 100, f"held at {held}"  # the loop went on after the burst
     assert res["foreign_frames"] > 0  # the controller saw the burst too, and ignored it
     # the closed loop still tracks the 5 mm step
     assert res["final_error_m"] < 0.1 * STEP_M, res

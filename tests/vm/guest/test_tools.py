@@ -24,7 +24,8 @@ DBC = ROOT / "dbc" / "ieha.dbc"
 SYNC, FEEDBACK_1, COMMAND_1, PARAMREQ_1, PARAMRESP_1, HEARTBEAT_1 = 0x080, 0x181, 0x201, 0x601, 0x581, 0x701
 ROBOT_SIDE = {SYNC, COMMAND_1, PARAMREQ_1}
 STEP_M = 0.005  # ieha-ctl track's default trajectory: step:0.005
-TRACK_WAIT = ["--timeout", "240", "--feedback-timeout", "20", "--no-progress"]  # start-up under TCG
+#: start-up under TCG; a lock-step feedback is waited for long enough that only a lost frame can miss it
+TRACK_WAIT = ["--timeout", "240", "--feedback-timeout", "120", "--no-progress"]
 
 
 def _track(guest, name: str, *args: str, log: Path | None = None):
@@ -119,28 +120,30 @@ TRACES = ("rec.blf", "rec.log", "track.log")
 
 
 @pytest.fixture(scope="module")
-def verified(lockstep) -> dict:
-    """``ieha-ctl verify`` of the three traces, run side by side (each start-up costs a minute here)."""
+def inspections(lockstep) -> dict:
+    """``ieha-ctl verify`` of the three traces and ``cantools decode`` of candump's log, all started at
+    once (each is minutes of CPU under TCG; the guest has two)."""
     g = lockstep.guest
     procs = {t: g.spawn(["ieha-ctl", "verify", lockstep.dir / t, "--json", "--no-progress"], f"verify-{t}")
              for t in TRACES}
+    procs["decode"] = g.spawn(["python", "-m", "cantools", "decode", DBC], "cantools-decode",
+                              stdin=lockstep.dir / "candump.log")
     for p in procs.values():
         p.wait()
     return procs
 
 
 @pytest.mark.parametrize("trace", TRACES)
-def test_verify_traces_recorded_on_vcan0_are_bit_exact(lockstep, verified, trace: str) -> None:
-    v = verified[trace]
+def test_verify_traces_recorded_on_vcan0_are_bit_exact(lockstep, inspections, trace: str) -> None:
+    v = inspections[trace]
     assert v.popen.returncode == 0, v.stderr[-3000:]
     res = v.json()
     assert res["match"] and res["bit_exact"] and res["differing_frames"] == 0
     assert res["identical_frames"] >= _count(lockstep.frames, FEEDBACK_1)
 
 
-def test_cantools_decodes_the_candump_log_with_our_dbc(lockstep) -> None:
-    dec = lockstep.guest.run(["python", "-m", "cantools", "decode", DBC], "cantools-decode",
-                             stdin=lockstep.dir / "candump.log")
+def test_cantools_decodes_the_candump_log_with_our_dbc(lockstep, inspections) -> None:
+    dec = inspections["decode"]
     assert dec.popen.returncode == 0, dec.stderr[-2000:]
     out = dec.stdout
     assert out.count("Feedback_N01(") == _count(lockstep.frames, FEEDBACK_1)
