@@ -505,7 +505,7 @@ def guest_env() -> dict[str, str]:
         "MPLBACKEND": "Agg",
         "LANG": "C.UTF-8",
     }
-    for k in ("CI", "OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"):
+    for k in ("CI", "OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "IEHA_VM_FORK", "IEHA_VM_HOLD_AT"):
         if k in os.environ:
             env[k] = os.environ[k]
     return env

@@ -16,13 +16,15 @@ always falls inside the loop, and the loop always has hundreds of ticks left aft
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 
 STEP_M = 0.005
 FEEDBACK_1 = "181#"
-#: of the loop's 1000 ticks: hold the controller here if the burst is still on (see the module docstring)
-HOLD_AT_FEEDBACK = 300
+#: of the loop's 1000 ticks: hold the controller here if the burst is still on (see the module docstring);
+#: env IEHA_VM_HOLD_AT lowers it to exercise the hold on a machine where the burst ends first
+HOLD_AT_FEEDBACK = int(os.environ.get("IEHA_VM_HOLD_AT", "300"))
 
 
 def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
