@@ -67,7 +67,8 @@ def _entry(argv0: str) -> Callable[[], object] | None:
 
 
 def forkable(cmd: Sequence[str]) -> bool:
-    if not enabled():
+    """One of our CLIs, and this process can fork safely (one thread: not e.g. an xdist worker)."""
+    if not enabled() or threading.active_count() > 1:
         return False
     if len(cmd) >= 3 and os.path.basename(cmd[0]) in ("python", "python3") and cmd[1] == "-m":
         return True
