@@ -152,8 +152,9 @@ def _child(cmd: Sequence[str], stdin: int, stdout: int, stderr: int, cwd: Path) 
         os.chdir(cwd)
         _fresh_process_state(cmd)
         rc = _run_child(cmd)
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):  # as the interpreter at exit: a closed stream is skipped
+            if not stream.closed:
+                stream.flush()
         if rc < 0:  # died of a signal the way the interpreter does: by that signal
             signal.signal(-rc, signal.SIG_DFL)
             os.kill(os.getpid(), -rc)
