@@ -1,8 +1,9 @@
 """Identification you can trust, measured: recover random plants, refuse what a trace cannot tell, cover.
 
 20 plants (seeded) with β, C_in, F_c, C_d drawn log-uniformly in [0.5×, 2×] of the model's defaults (F_s
-follows F_c). Excitation: ``ieha-ctl identify --design`` for those four on the default parameters (2 s,
-design seed 0), written once and played on every plant in lock-step exactly as ``track --sync`` plays it
+follows F_c; C_d capped at 1, the physical limit of a discharge coefficient). Excitation: ``ieha-ctl
+identify --design`` for those four on the default parameters (2 s, design seed 0), written once and
+played on every plant in lock-step exactly as ``track --sync`` plays it
 (``host_tools.identify.design.closed_loop``), with sensor-noise seed 1000 + plant. Each trace is fitted
 (a) with the trace's noise seed and (b) with a different seed (as on hardware, where the noise is unknown).
 
@@ -33,6 +34,9 @@ NAMES = ["beta", "C_in", "F_c", "C_d"]
 def plant(base, rng):
     f = {n: float(np.exp(rng.uniform(math.log(0.5), math.log(2.0)))) for n in NAMES}
     kw = {n: getattr(base, n) * f[n] for n in NAMES}
+    # C_d is a vena contracta ratio (eq. 9): IEHAParams accepts 0.1..1, so 2x the default 0.62 is cut at 1
+    kw["C_d"] = min(kw["C_d"], 1.0)
+    f["C_d"] = kw["C_d"] / base.C_d
     kw["F_s"] = base.F_s * f["F_c"]
     return base.replace(**kw), f
 

@@ -12,6 +12,7 @@ fraction of its own uncertainty: that is "at the optimum", whatever the relative
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,7 +27,7 @@ BOUNDS = {
     "C_in": (1e-16, 1e-10),  # a lapped piston seal .. a torn one [m³/(s Pa)]
     "C_ex": (1e-17, 1e-11),
     "F_c": (0.01, 500.0),  # Coulomb friction of a 17 mm piston's seals [N]
-    "C_d": (0.1, 2.0),  # discharge coefficient, here the valve's effective gain (≤ 1 physically, eq. 9)
+    "C_d": (0.1, 1.0),  # discharge coefficient (eq. 9): a vena contracta ratio, ≤ 1
 }
 COST_TOL = 1e-3  # stop when an iteration lowers the χ²/2 cost by less than this (noise units)
 
@@ -43,12 +44,25 @@ class FitResult:
     cost_start: float = math.nan
 
 
+def declared_range(name: str) -> tuple[float, float]:
+    """The range the parameter set itself accepts (IEHAParams field metadata): no bound may leave it."""
+    from emulator.model import IEHAParams
+
+    for f in dataclasses.fields(IEHAParams):
+        if f.name == name and "range" in f.metadata:
+            lo, hi, _ = f.metadata["range"]
+            return float(lo), float(hi)
+    return 0.0, math.inf
+
+
 def bounds_theta(names: list[str], p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds in θ = log(value / start)."""
+    """Bounds in θ = log(value / start), within what IEHAParams accepts."""
     lo, hi = [], []
     for n, v in zip(names, p0, strict=True):
         a, b = BOUNDS.get(n, (0.1 * v, 10.0 * v))
         a, b = min(a, 0.5 * v), max(b, 2.0 * v)  # a start outside the physical range still gets room
+        r_lo, r_hi = declared_range(n)
+        a, b = max(a, r_lo, 1e-300), min(b, r_hi)
         lo.append(math.log(a / v))
         hi.append(math.log(b / v))
     return np.array(lo), np.array(hi)

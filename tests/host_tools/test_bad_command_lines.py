@@ -196,6 +196,9 @@ CTL = [
     (["identify", "{T}", "--start", "{D}"], "folder"),
     (["identify", "{T}", "--max-nfev", "1000000"], "--max-nfev"),
     (["identify", "{T}", "--node", "0"], ">= 1"),
+    (["identify", "--design", "--params", "beta"], "--design needs -o"),
+    (["study", "{X}.toml", "--out", "{D}/study"], "no such study file"),
+    (["study", "{study_axes}", "--out", "{D}/study"], "unknown key"),
     (["nosuchcommand"], "invalid choice"),
 ]
 
@@ -205,7 +208,8 @@ def files(tmp_path_factory, lockstep_log):
     d = tmp_path_factory.mktemp("bad")
     out = {"T": str(lockstep_log), "D": str(d / "folder"), "X": str(d / "missing")}
     (d / "folder").mkdir()
-    for name, text in {**FW_FILES, **PLANT_FILES, **FAULT_FILES}.items():
+    study = {"study_axes": '[study]\nduration = 1\n[axes]\n"nonsense.x" = [1, 2]\n'}
+    for name, text in {**FW_FILES, **PLANT_FILES, **FAULT_FILES, **study}.items():
         path = d / f"{name}.toml"
         path.write_text(text)
         out[name] = str(path)

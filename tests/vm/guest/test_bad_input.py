@@ -1,6 +1,6 @@
 """Bad input on the real socket while a lock-step closed loop runs: can-utils' malformed frames, then a
 ``cangen`` burst of random frames at full rate on vcan0. The loop keeps tracking; the emulator counts what it
-rejected and ignored.
+rejected and what its kernel acceptance filter (issue 11) kept out.
 
 Under QEMU TCG a Python reader drains a few hundred frames a second while ``cangen -g 0`` writes tens of
 thousands: a flood that never stops starves every Python socket (the kernel drops most frames, SYNCs
@@ -22,6 +22,9 @@ import time
 
 STEP_M = 0.005
 FEEDBACK_1 = "181#"
+#: what the emulator hosting node 1 consumes (SYNC, Command_N01, ParamRequest_N01): its kernel filter admits
+#: these and node 1's own transmit IDs, nothing else
+CONSUMED = {0x080, 0x201, 0x601}
 #: of the loop's 1000 ticks: hold the controller here if the burst is still on (see the module docstring);
 #: env IEHA_VM_HOLD_AT lowers it to exercise the hold on a machine where the burst ends first
 HOLD_AT_FEEDBACK = int(os.environ.get("IEHA_VM_HOLD_AT", "300"))
@@ -65,15 +68,28 @@ def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
     res = track.json()
     assert res["ok"] and res["ticks"] == 1000
     assert feedbacks() > n_fb + 100, f"held at {held}"  # the loop went on after the burst
-    assert res["foreign_frames"] > 0  # the controller saw the burst too, and ignored it
     # the closed loop still tracks the 5 mm step
     assert res["final_error_m"] < 0.1 * STEP_M, res
     time.sleep(1.0)
     assert emu.stop() == 0, emu.stderr[-3000:]
     cd.stop(signal.SIGINT)
+    on_wire: dict[int, int] = {}
+    for line in (guest.dir / "candump.log").read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and "#" in parts[2]:
+            aid = int(parts[2].split("#")[0], 16)
+            on_wire[aid] = on_wire.get(aid, 0) + 1
+    assert len(set(on_wire) - CONSUMED) > 100  # the bus did carry the burst
+    # the controller's kernel filter passes only node 1's device frames; of those track ignores only
+    # ParamResponse_N01 (0x581): random frames there are all the foreign frames it may have seen
+    assert res["rx_filter"] == "kernel" and res["foreign_frames"] <= on_wire.get(0x581, 0), res
     m = json.loads((guest.dir / "emu.json").read_text())
-    rx = m["buses"][0]["rx"]
+    bus = m["buses"][0]
+    rx = bus["rx"]
+    assert bus["rx_filter"] == "kernel", bus
+    # the deterministic bad Commands reached the device and were rejected; the foreign 7FF and cangen's
+    # random IDs never reached the process at all
     assert rx.get("rejected.wrong_dlc", 0) >= 1 and rx.get("rejected.crc", 0) >= 1, rx
-    assert rx.get("foreign", 0) > 100, rx  # cangen's random IDs, counted and ignored
-    assert rx["frames"] > rx.get("command", 0) + rx.get("sync", 0) + 100, rx
+    ignored = {k: v for k, v in rx.items() if k in ("foreign", "other_node", "other_device")}
+    assert sum(ignored.values()) == 0, rx
     assert rx.get("command", 0) > 0 and rx.get("sync", 0) > 0
