@@ -12,14 +12,13 @@ fraction of its own uncertainty: that is "at the optimum", whatever the relative
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .model import Problem
+from .model import Problem, declared_range
 
 #: physical bounds [SI] of the default parameters; others get ×[0.1, 10] of the start value
 BOUNDS = {
@@ -42,17 +41,6 @@ class FitResult:
     stopped: str  # "optimum" | "max_nfev" | "step_tolerance" | "bound"
     stages: list[dict[str, Any]] = field(default_factory=list)
     cost_start: float = math.nan
-
-
-def declared_range(name: str) -> tuple[float, float]:
-    """The range the parameter set itself accepts (IEHAParams field metadata): no bound may leave it."""
-    from emulator.model import IEHAParams
-
-    for f in dataclasses.fields(IEHAParams):
-        if f.name == name and "range" in f.metadata:
-            lo, hi, _ = f.metadata["range"]
-            return float(lo), float(hi)
-    return 0.0, math.inf
 
 
 def bounds_theta(names: list[str], p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

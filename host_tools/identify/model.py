@@ -18,6 +18,7 @@ Why it is built this way:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -93,6 +94,10 @@ def load(trace: Trace, node: int | None, max_ticks: int | None):
         raise IdentifyInputError(f"{trace.path}: no Command frames for node {node} (nodes: {cmd_nodes})")
     lockstep = any(m.arbitration_id == protocol.SYNC_ID for m in frames)
     ordered = sorted(frames, key=lambda m: m.timestamp)
+    if lockstep:  # as verify does: SYNCs the device never saw (it started late) are not device ticks
+        from ..align import align
+
+        ordered = align(ordered, [node], fd).robot
     commands = sim.commands_from_frames(ordered, node, fd=fd, split="sync" if lockstep else "feedback")
     meas = measured_feedback(trace, node, fd)
     if not meas:
@@ -109,10 +114,22 @@ def load(trace: Trace, node: int | None, max_ticks: int | None):
     return cmds, meas, node, fd, lockstep, len(cmd_nodes)
 
 
+def declared_range(name: str) -> tuple[float, float]:
+    """The range the parameter set itself accepts (IEHAParams field metadata): no model run may leave it."""
+    from emulator.model import IEHAParams
+
+    for f in dataclasses.fields(IEHAParams):
+        if f.name == name and "range" in f.metadata:
+            lo, hi, _ = f.metadata["range"]
+            return float(lo), float(hi)
+    return 0.0, math.inf
+
+
 def params_at(base, names: list[str], p0: np.ndarray, theta: np.ndarray, **extra: float):
-    """The parameter set at θ (log-factors of p0), F_s following F_c."""
+    """The parameter set at θ (log-factors of p0), F_s following F_c. A value a finite-difference step pushes
+    past the declared range (e.g. C_d a hair above 1 at its bound) is held at the range's edge."""
     vals = p0 * np.exp(theta)
-    kw = {n: float(v) for n, v in zip(names, vals, strict=True)}
+    kw = {n: float(np.clip(v, *declared_range(n))) for n, v in zip(names, vals, strict=True)}
     if "F_c" in kw and "F_s" not in kw:
         kw["F_s"] = float(base.F_s) * kw["F_c"] / float(base.F_c)
     return base.replace(**extra, **kw)
