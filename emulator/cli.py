@@ -217,6 +217,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         run.finish()
     summary = run.summary()
     summary["exit_code"] = code
+    if args.csv:
+        try:
+            run.runner.metrics.write_csv(args.csv)
+        except OSError as e:
+            print(f"ieha-emu: error: cannot write CSV {args.csv}: {e}", file=log)
+            code = code or EXIT_RUNTIME
+    return _report(args, summary, code, log)
+
+
+def _report(args: argparse.Namespace, summary: dict, code: int, log) -> int:
+    """The end of a run, one process or several: --metrics JSON, then the summary (--json or lines)."""
+    from .app import Run
+
     if args.metrics:
         from .metrics import write_json
 
@@ -225,12 +238,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         except OSError as e:
             print(f"ieha-emu: error: cannot write metrics {args.metrics}: {e}", file=log)
             code = code or EXIT_RUNTIME
-    if args.csv:
-        try:
-            run.runner.metrics.write_csv(args.csv)
-        except OSError as e:
-            print(f"ieha-emu: error: cannot write CSV {args.csv}: {e}", file=log)
-            code = code or EXIT_RUNTIME
     if args.json:
         import json
 
@@ -238,14 +245,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         print(json.dumps(summary, default=_jsonable), flush=True)
     else:
-        for line in run.summary_lines(summary):
+        for line in Run.summary_lines(summary):
             print(line, file=log, flush=True)
     return code
 
 
 def cmd_run_workers(args: argparse.Namespace) -> int:
     """``--workers``: the buses in several processes (:mod:`emulator.workers`)."""
-    from .app import Run, config_from_args
+    from .app import config_from_args
     from .buses import BusError
     from .workers import WorkerError, resolve_workers, run_workers
 
@@ -267,24 +274,7 @@ def cmd_run_workers(args: argparse.Namespace) -> int:
         return e.code
     except ValueError as e:
         raise UsageError(str(e)) from None
-    if args.metrics:
-        from .metrics import write_json
-
-        try:
-            write_json(summary, args.metrics)
-        except OSError as e:
-            print(f"ieha-emu: error: cannot write metrics {args.metrics}: {e}", file=log)
-            code = code or EXIT_RUNTIME
-    if args.json:
-        import json
-
-        from .metrics import _jsonable
-
-        print(json.dumps(summary, default=_jsonable), flush=True)
-    else:
-        for line in Run.summary_lines(summary):
-            print(line, file=log, flush=True)
-    return code
+    return _report(args, summary, code, log)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -130,6 +130,19 @@ def test_sensor_bias_noise_stuck():
     assert np.all(pa[100:150] == pa[100]) and eng.counters["faults.sensor_stuck.active_ticks"] == 50
 
 
+def _spool_after_a_step(eng: Engine) -> list[float]:
+    """X over 300 ticks of a closed loop whose target steps by 5 mm at tick 100."""
+    ctl = MiniController()
+    xs = []
+    for k in range(300):
+        if k == 100:
+            ctl.target[1] += 5e-3
+        for m in eng.tick([ctl.command(1), ctl.sync_frame()]):
+            ctl.observe(m)
+        xs.append(eng.state(1)["X"])
+    return xs
+
+
 def test_leakage_supply_loss_stuck_spool_external_force():
     # external force: the held piston is pushed, chamber pressure rises to carry it
     eng, _, _ = run(
@@ -146,24 +159,9 @@ def test_leakage_supply_loss_stuck_spool_external_force():
     assert st["state"] == DeviceState.FAULT and st["fault"] == FaultCode.SUPPLY_PRESSURE_LOSS
     # stuck spool: X stays where it was while the controller moves its setpoint
     eng = Engine([1], seed=3, faults=[make_fault({"type": "stuck_spool", "at_tick": 100})])
-    ctl = MiniController()
-    xs = []
-    for k in range(300):
-        if k == 100:
-            ctl.target[1] += 5e-3
-        for m in eng.tick([ctl.command(1), ctl.sync_frame()]):
-            ctl.observe(m)
-        xs.append(eng.state(1)["X"])
+    xs = _spool_after_a_step(eng)
     # the same command sequence without the fault moves the spool: the stuck run's flat X is the fault's doing
-    free = Engine([1], seed=3)
-    ctl_free = MiniController()
-    xs_free = []
-    for k in range(300):
-        if k == 100:
-            ctl_free.target[1] += 5e-3
-        for m in free.tick([ctl_free.command(1), ctl_free.sync_frame()]):
-            ctl_free.observe(m)
-        xs_free.append(free.state(1)["X"])
+    xs_free = _spool_after_a_step(Engine([1], seed=3))
     assert max(xs[101:]) - min(xs[101:]) < 1e-9
     assert max(abs(x - xs_free[99]) for x in xs_free[101:]) > 1e-4  # opened by > 0.1 mm after the step
     assert eng.state(1)["drive_setpoint"] > 1e-4  # commanded away, spool did not follow
