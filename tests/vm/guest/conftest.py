@@ -135,12 +135,19 @@ class Proc:
 
 
 def receivers(iface: str) -> int:
-    """Unfiltered CAN raw sockets bound to ``iface``: one entry each in the kernel's ``rcvlist_all``.
+    """Receive-list entries of CAN raw sockets bound to ``iface``, over the kernel's lists.
 
-    (python-can also registers an error-frame filter, in ``rcvlist_err``: not counted, so every process
-    that opens one unfiltered socket adds exactly one.)"""
-    text = Path("/proc/net/can/rcvlist_all").read_text()
-    return sum(1 for line in text.splitlines() if re.match(rf"^\s+{re.escape(iface)}\s", line))
+    An unfiltered socket (candump, a recorder) adds one entry to ``rcvlist_all``; a socket with acceptance
+    filters (the emulator, ``track``: issue 11) adds one per filter to ``rcvlist_sff`` / ``rcvlist_fil``
+    instead. python-can's error-frame filter (``rcvlist_err``) is not counted, so every process that opens a
+    socket adds at least one."""
+    n = 0
+    for name in ("rcvlist_all", "rcvlist_fil", "rcvlist_inv", "rcvlist_sff", "rcvlist_eff"):
+        path = Path("/proc/net/can") / name
+        if path.exists():
+            text = path.read_text()
+            n += sum(1 for line in text.splitlines() if re.match(rf"^\s+{re.escape(iface)}\s", line))
+    return n
 
 
 def candump_frames(path: Path) -> list[tuple[int, str, str]]:
