@@ -1,11 +1,7 @@
 """Bad input on the real socket while a lock-step closed loop runs: can-utils' malformed frames, then a
-``cangen`` burst of random frames at full rate on vcan0. The loop keeps tracking; the emulator counts what it
-rejected and what its kernel acceptance filter (issue 11) kept out.
-
-Under QEMU TCG a Python reader drains a few hundred frames a second while ``cangen -g 0`` writes tens of
-thousands: a flood that never stops starves every Python socket (the kernel drops most frames, SYNCs
-included) and no loop can run. So the flood is a burst (``-n``) at full rate in the middle of the loop; frames
-the kernel drops for lack of buffer show as missed feedback, never as a crash or a lost loop.
+burst of 20 000 foreign frames (random standard IDs, lengths and payloads; ``canplayer``, 1 ms apart) on
+vcan0. The loop keeps tracking; the emulator counts what it rejected, and its kernel acceptance filter (issue
+11) keeps every foreign frame out of the process, as candump shows them on the wire.
 
 Which ends first, the burst or the 1000-tick loop, depends on the speeds of the machine and of TCG. So the
 test does not race them: if the loop gets to tick ~300 while the burst is still on, the controller is held
@@ -17,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import time
 
@@ -45,9 +42,14 @@ def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
         return (guest.dir / "candump.log").read_text().count(FEEDBACK_1)
 
     guest.wait_until("the loop to run (50 feedback frames)", lambda: feedbacks() >= 50, watch=[track, emu])
-    # random IDs, lengths and payloads, no gap; -i: keep going when a queue is full (ENOBUFS)
-    flood = guest.spawn(["cangen", "vcan0", "-g", "0", "-I", "r", "-L", "r", "-D", "r", "-i", "-n", "20000"],
-                        "cangen")
+    # 20 000 frames of random standard IDs, lengths and payloads, 1 ms apart: foreign traffic, i.e. none on
+    # the IDs node 1 consumes. (cangen -I r also hits SYNC / Command_N01 / ParamRequest_N01, where random
+    # payloads are real E2E errors and spoofed SYNCs the firmware rightly reacts to: with the kernel filter
+    # every one of them reaches the device, and five bad Commands in a row trip E2E_ERRORS, as they should.
+    # Those paths are tested with the deterministic frames above and in tests/emulator.)
+    burst = guest.dir / "burst.log"
+    burst.write_text(_foreign_burst(20_000))
+    flood = guest.spawn(["canplayer", "-t", "-g", "1", "-I", burst], "canplayer")
     held = []
 
     def burst_over() -> bool:
@@ -61,7 +63,7 @@ def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
         track.popen.send_signal(signal.SIGCONT)
     assert flood.popen.returncode == 0, flood.stderr
     n_fb = feedbacks()
-    report(f"cangen burst over at {n_fb} feedback frames; controller "
+    report(f"burst over at {n_fb} feedback frames; controller "
            + (f"held from {held[0]} until then" if held else "not held"))
     track.wait()
     assert track.popen.returncode == 0, track.stderr[-3000:]
@@ -93,3 +95,14 @@ def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
     ignored = {k: v for k, v in rx.items() if k in ("foreign", "other_node", "other_device")}
     assert sum(ignored.values()) == 0, rx
     assert rx.get("command", 0) > 0 and rx.get("sync", 0) > 0
+
+
+def _foreign_burst(n: int, seed: int = 11) -> str:
+    """A candump log of ``n`` frames with random standard IDs outside ``CONSUMED``, random DLC and data."""
+    rng = random.Random(seed)
+    ids = [i for i in range(0x800) if i not in CONSUMED]
+    lines = []
+    for k in range(n):
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9))).hex().upper()
+        lines.append(f"({k / 1000:.6f}) vcan0 {rng.choice(ids):03X}#{data}")
+    return "\n".join(lines) + "\n"
