@@ -397,7 +397,7 @@ class Run:
                     "ticks": es["ticks"],
                     "sync": es["sync"],
                     "rx": rx,
-                    "rx_filter": link.rxp.method if link.rxp is not None else None,
+                    "rx_filter": link.rx_method,
                     "rcvbuf_bytes": link.rcvbuf,
                     "foreign_on_own_id": es.get("foreign_on_own_id", {}),
                     "tx": es["tx"],

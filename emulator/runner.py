@@ -127,6 +127,7 @@ class Link:
     rxp: RxPath | None = None  # acceptance filter and echo bookkeeping of the open bus
     rx_counts: Counters = field(default_factory=Counters)  # of buses closed since (own_echo, filtered, ...)
     rcvbuf: int | None = None  # receive buffer granted [bytes]
+    rx_method: str | None = None  # how the last open bus filtered ("kernel", "udp", None): kept after close
 
     def name(self) -> str:
         return self.spec.describe()
@@ -139,6 +140,7 @@ class Link:
         nodes = self.engine.nodes
         extra = getattr(self.engine, "extra_rx_ids", frozenset())  # e.g. NMT for the CANopen profile
         self.rxp = RxPath(bus, device_rx_ids(nodes) | device_tx_ids(nodes) | extra)
+        self.rx_method = self.rxp.method
         try:
             self.rcvbuf = enlarge_receive_buffer(bus, RCVBUF)
         except OSError:

@@ -22,6 +22,7 @@ FEEDBACK_1 = "181#"
 #: what the emulator hosting node 1 consumes (SYNC, Command_N01, ParamRequest_N01): its kernel filter admits
 #: these and node 1's own transmit IDs, nothing else
 CONSUMED = {0x080, 0x201, 0x601}
+DEVICE_1 = {0x081, 0x181, 0x281, 0x581, 0x701}  # what node 1 sends: track's kernel filter admits these
 #: of the loop's 1000 ticks: hold the controller here if the burst is still on (see the module docstring);
 #: env IEHA_VM_HOLD_AT lowers it to exercise the hold on a machine where the burst ends first
 HOLD_AT_FEEDBACK = int(os.environ.get("IEHA_VM_HOLD_AT", "300"))
@@ -82,9 +83,10 @@ def test_cangen_burst_while_the_loop_tracks(guest, report) -> None:
             aid = int(parts[2].split("#")[0], 16)
             on_wire[aid] = on_wire.get(aid, 0) + 1
     assert len(set(on_wire) - CONSUMED) > 100  # the bus did carry the burst
-    # the controller's kernel filter passes only node 1's device frames; of those track ignores only
-    # ParamResponse_N01 (0x581): random frames there are all the foreign frames it may have seen
-    assert res["rx_filter"] == "kernel" and res["foreign_frames"] <= on_wire.get(0x581, 0), res
+    # the controller's kernel filter passes only node 1's device frames: the burst's frames on those IDs are
+    # all the foreign frames it may have seen
+    hits = sum(1 for line in burst.read_text().splitlines() if int(line.split()[2][:3], 16) in DEVICE_1)
+    assert res["rx_filter"] == "kernel" and res["foreign_frames"] <= hits, (hits, res)
     m = json.loads((guest.dir / "emu.json").read_text())
     bus = m["buses"][0]
     rx = bus["rx"]
