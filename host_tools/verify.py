@@ -329,6 +329,11 @@ def _divergence(key, r, m, decode, what: str) -> dict[str, Any]:
     return d
 
 
+def _first(items: list[int], sep: str = ", ", n: int = 5) -> str:
+    """The first ``n`` of ``items`` joined by ``sep``, with ", …" when there are more."""
+    return sep.join(map(str, items[:n])) + (", …" if len(items) > n else "")
+
+
 def format_result(r: dict[str, Any]) -> str:
     verdict = (
         ("MATCH (bit-exact)" if r["bit_exact"] else "MATCH (within tolerances)") if r["match"] else "MISMATCH"
@@ -351,24 +356,18 @@ def format_result(r: dict[str, Any]) -> str:
     if r.get("unanswered_syncs"):
         u = r["unanswered_syncs"]
         lines.append(
-            f"  {len(u)} SYNCs the device did not answer (trace SYNC #{', #'.join(map(str, u[:5]))}"
-            + (", …" if len(u) > 5 else "")
-            + "): not replayed"
+            f"  {len(u)} SYNCs the device did not answer (trace SYNC #{_first(u, ', #')}): not replayed"
         )
     if r.get("ticks_without_recorded_sync"):
         t = r["ticks_without_recorded_sync"]
         lines.append(
-            f"  {len(t)} device ticks with no recorded SYNC (ticks {', '.join(map(str, t[:5]))}"
-            + (", …" if len(t) > 5 else "")
-            + "): a SYNC was inserted"
+            f"  {len(t)} device ticks with no recorded SYNC (ticks {_first(t)}): a SYNC was inserted"
         )
     if r.get("ticks_without_recorded_feedback"):
         t = r["ticks_without_recorded_feedback"]
         lines.append(
-            f"  {len(t)} ticks whose SYNC has no recorded Feedback "
-            f"(ticks {', '.join(map(str, t[:5]))}"
-            + (", …" if len(t) > 5 else "")
-            + "): lost on the way or never sent"
+            f"  {len(t)} ticks whose SYNC has no recorded Feedback (ticks {_first(t)}): "
+            "lost on the way or never sent"
         )
     if r.get("model_frames_after_trace_end"):
         lines.append(
