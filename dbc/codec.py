@@ -403,8 +403,13 @@ class Codec:
         self, msg: Any, e2e: E2EReceiver | None = None, *, check_crc: bool = True
     ) -> Decoded | Rejection:
         """Decoded or Rejection for any input; never raises (module docstring)."""
+        return self._decode_guarded(msg, e2e, check_crc, False)
+
+    def _decode_guarded(
+        self, msg: Any, e2e: E2EReceiver | None, check_crc: bool, si: bool
+    ) -> Decoded | Rejection:
         try:
-            return self._decode(msg, e2e, check_crc, False)
+            return self._decode(msg, e2e, check_crc, si)
         except Exception as exc:  # the contract: nothing escapes to the caller
             try:
                 aid = int(msg.arbitration_id)
@@ -515,11 +520,4 @@ class Codec:
         self, msg: Any, e2e: E2EReceiver | None = None, *, check_crc: bool = True
     ) -> Decoded | Rejection:
         """``decode`` with the values converted to SI."""
-        try:
-            return self._decode(msg, e2e, check_crc, True)
-        except Exception as exc:  # the contract: nothing escapes to the caller
-            try:
-                aid = int(msg.arbitration_id)
-            except Exception:
-                aid = -1
-            return Rejection(Reason.MALFORMED, aid, f"undecodable frame: {type(exc).__name__}: {exc}")
+        return self._decode_guarded(msg, e2e, check_crc, True)
