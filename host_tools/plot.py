@@ -4,8 +4,9 @@ Default panels: X* (command), spool position X and eccentricity E (Fig. 6); cham
 P_A − P_B (Figs. 8/14); piston velocity Ẏ (Fig. 9); piston position Y (Fig. 10). The pump flow of Fig. 7
 is not on the bus (left out rather than guessed from Ẏ, which would hide compressibility and leakage).
 
-Time axis: a lockstep trace (SYNC frames present) is plotted in device time, tick × period (1 ms), since
-its wall-clock timestamps only say how fast the two processes exchanged frames; other traces use their
+Time axis: device time, the unwrapped Feedback Tick × its period (1 ms), the one definition of
+:mod:`host_tools.signals` (a lockstep trace's wall-clock timestamps only say how fast the two processes
+exchanged frames); a Command is drawn at the tick that latches it. A trace without Feedback uses its
 timestamps. Values are decoded to SI and shown in engineering units (mm, mm/s, bar, A).
 
 Lines break where a signal has no data (an interval over ``GAP_FACTOR`` × its median interval: a pause
@@ -18,7 +19,6 @@ relative to the position at the run's first command — and drawn beside Y, with
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ import numpy as np
 
 from . import protocol
 from .response import step_metrics
+from .signals import trace_signals
 from .traces import Trace
 
 GAP_FACTOR = 10.0
@@ -61,12 +62,9 @@ class PlotError(ValueError):
 def series(
     trace: Trace, node: int | None = None
 ) -> tuple[int, dict[str, tuple[np.ndarray, np.ndarray]], str]:
-    """(node, {signal: (t [s], values SI)}, time-axis label) for one node of a trace."""
-    from dbc.codec import Codec, Decoded
-
+    """(node, {signal: (t [s], values SI)}, time-axis label) for one node of a trace
+    (:func:`host_tools.signals.trace_signals`, plus ``DeltaP``)."""
     frames = trace.frames
-    fd = any(m.is_fd or len(m.data) > 8 for m in frames)
-    codec = Codec(fd=fd)
     nodes = sorted({c[1] for m in frames if (c := protocol.classify(m.arbitration_id)) and c[1] > 0})
     if not nodes:
         raise PlotError(f"{trace.path}: no IEHA frames in this trace")
@@ -74,37 +72,12 @@ def series(
         node = nodes[0]
     elif node not in nodes:
         raise PlotError(f"{trace.path}: no frames of node {node} (nodes in the trace: {nodes})")
-    lockstep = any(m.arbitration_id == protocol.SYNC_ID for m in frames)
-    period = protocol.cycle_time(protocol.SYNC_ID, fd) or 1e-3
-    t0 = min(m.timestamp for m in frames)
-    data: dict[str, list[tuple[float, float]]] = defaultdict(list)
-    tick = 0
-    for m in frames:
-        if m.arbitration_id == protocol.SYNC_ID:
-            tick += 1
-            continue
-        c = protocol.classify(m.arbitration_id)
-        if c is None or c[1] != node:
-            continue
-        d = codec.decode_si(m, check_crc=False)
-        if not isinstance(d, Decoded):
-            continue
-        t = tick * period if lockstep else m.timestamp - t0
-        for s, v in d.signals.items():
-            if s in ("CRC", "Counter", "Tick", "FaultReset"):
-                continue
-            if c[0] == "Command" and s == "Mode":
-                data["CommandMode"].append((t, float(v)))
-            if c[0] == "Command" and s not in ("SpoolPositionSetpoint", "CoilCurrentSetpoint", "Mode"):
-                continue
-            if c[0] == "Heartbeat" and s == "State":
-                continue
-            data[s].append((t, float(v)))
-    out = {s: (np.array([p[0] for p in v]), np.array([p[1] for p in v])) for s, v in data.items()}
+    decoded = trace_signals(frames)
+    out = dict(decoded.nodes.get(node, {}))
     if "PressureA" in out and "PressureB" in out and len(out["PressureA"][0]) == len(out["PressureB"][0]):
         ta, pa = out["PressureA"]
         out["DeltaP"] = (ta, pa - out["PressureB"][1])
-    return node, out, "device time [s] (tick × 1 ms)" if lockstep else "time [s]"
+    return node, out, decoded.time_label
 
 
 def break_gaps(t: np.ndarray, v: np.ndarray, factor: float = GAP_FACTOR) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +114,7 @@ def reference(
         except TrajectoryError as e:
             raise PlotError(f"--reference: {e}") from None
         t0, t1 = float(tm[i0]), float(tm[i1])
-        before = np.flatnonzero(ty <= t0)
+        before = np.flatnonzero(ty < t0)
         origin = float(y[before[-1]] if before.size else y[0])
         sel = (ty >= t0) & (ty <= t1)
         t_seg = ty[sel]

@@ -12,8 +12,9 @@ integer nanoseconds of simulated time:
   jitter δ_j on absolute deadlines, as ``ieha-ctl track`` schedules); it sees the frames that arrived by a_j,
   and its Commands arrive at a_j + latency_j + wire time.
 
-The controller talks to the device through :class:`emulator.pytest_plugin.IEHAClient` (the one robot-side
-client: E2E-correct Commands, decoded Feedback) on :class:`SimBus`, a python-can-like bus in simulated time.
+The controller talks to the device through :class:`host_tools.pytest_plugin.IEHAClient` (the one
+robot-side client: E2E-correct Commands, decoded Feedback) on :class:`SimBus`, a python-can-like bus in
+simulated time.
 A run is a pure function of its spec: the Engine's noise and faults draw from the run's seed, the
 controller's timing from a separate stream of the same seed, so a run is bit-reproducible on any machine
 and under any load. Errors are measured on the plant's true position, not on what the sensor reported.
@@ -267,7 +268,7 @@ def _loop(
     spec: dict[str, Any], emu: Any, nodes: list[int], T: int, duration: float, P: int, n_win: int
 ) -> dict[str, Any]:
     """Device ticks and controller activations in time order (module docstring); the metrics."""
-    from emulator.pytest_plugin import IEHAClient
+    from host_tools.pytest_plugin.client import IEHAClient
 
     from ..trajectories import Step, parse
 
@@ -394,7 +395,7 @@ def warm() -> dict[str, Any]:
     if _WORKER["warm_s"] is None:
         t0 = time.perf_counter()
         from emulator.api import Emulator
-        from emulator.pytest_plugin import shared_codec
+        from host_tools.signals import shared_codec
 
         shared_codec(False)
         with Emulator(bus=None, nodes=[1], mode="fast") as emu:

@@ -275,7 +275,7 @@ def test_nothing_left_behind_after_failing_tests(pytester: pytest.Pytester) -> N
 
 def test_isolated_channels_are_unique_and_silent_to_each_other() -> None:
     from emulator.api import Emulator
-    from emulator.pytest_plugin import IEHAClient, IEHAOptions, bus_spec, isolated_channel
+    from host_tools.pytest_plugin import IEHAClient, IEHAOptions, bus_spec, isolated_channel
 
     assert isolated_channel("virtual")[0] != isolated_channel("virtual")[0]
     a, b = isolated_channel("udp_multicast"), isolated_channel("udp_multicast")
@@ -352,7 +352,7 @@ def test_xdist_workers_never_see_each_others_frames(pytester: pytest.Pytester) -
 
 
 def test_plugin_import_is_cheap_and_side_effect_free() -> None:
-    code = ("import sys, threading; import emulator.pytest_plugin; "
+    code = ("import sys, threading; import host_tools.pytest_plugin; "
             "heavy = [m for m in ('can', 'numpy', 'numba', 'matplotlib', 'cantools', 'emulator.api') "
             "if m in sys.modules]; print(heavy, threading.active_count())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
