@@ -38,6 +38,7 @@ import can
 import numpy as np
 
 from . import protocol
+from .signals import unwrap_tick
 
 PERCENTILES = (50.0, 99.0, 99.9)
 
@@ -187,12 +188,9 @@ def track_slots(
     for i in range(1, n):
         if ticks is not None and modulo:
             # the sender's own tick, unwrapped around the newest one by the time since that one arrived
-            # (not by an absolute clock: a lagging sender's ticks drift from wall time): a late frame of
-            # an older slot is a small step back, a loss a step forward, a long silence whole wraps
-            d = (int(ticks[i]) - k_prev) % modulo
-            elapsed = (t[i] - t_newest) / period  # since the newest slot's frame arrived, in periods
-            d += round((elapsed - d) / modulo) * modulo  # of d + j·M the one nearest to the elapsed time
-            ki = k_prev + d
+            # (not by an absolute clock: a lagging sender's ticks drift from wall time), as
+            # host_tools.signals defines device time for a plot
+            ki = unwrap_tick(k_prev, int(ticks[i]), modulo, (t[i] - t_newest) / period)
         else:
             ki = k_prev + max(1, round((t[i] - r) / period))
         k[i] = ki

@@ -400,3 +400,44 @@ def test_trace_holds_every_frame_of_both_sides_and_verifies(ieha_client, ieha_em
     assert len(frames) == ieha_trace.count
     result = verify(load(ieha_trace.path), seed=6)
     assert result["bit_exact"], result["first_divergence"]
+
+
+# ------------------------------------------------------------------------------------------- old module name
+
+
+def test_old_module_warns_and_re_exports_the_plugins_names() -> None:
+    code = ("import warnings\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    import emulator.pytest_plugin as old\n"
+            "import host_tools.pytest_plugin as new\n"
+            "print([(x.category.__name__, str(x.message)) for x in w])\n"
+            "names = ('IEHAClient', 'IEHAOptions', 'TraceCapture', 'OptionError', 'bus_spec', 'write_plot')\n"
+            "print(all(getattr(old, n) is getattr(new, n) for n in names))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    warned, same = out.strip().splitlines()
+    assert "DeprecationWarning" in warned and "use host_tools.pytest_plugin" in warned
+    assert same == "True"
+
+
+OLD_NAME_TEST = """
+def test_old_name(ieha_client, ieha_emulator):
+    ieha_client.step(3)
+    assert ieha_emulator.tick == 3 and set(ieha_client.feedback) == {1}
+"""
+
+
+@pytest.mark.parametrize("how", ["conftest", "-p", "conftest, -p no:ieha"])
+def test_old_module_name_still_loads_the_plugin_once(pytester: pytest.Pytester, how: str) -> None:
+    """``pytest_plugins = ["emulator.pytest_plugin"]`` or ``-p emulator.pytest_plugin`` beside the entry point
+    (or instead of it): the fixtures and options exist once, no 'already registered' error."""
+    args = ["-W", "ignore::DeprecationWarning"]
+    if "conftest" in how:
+        pytester.makeconftest('pytest_plugins = ["emulator.pytest_plugin"]')
+    else:
+        args += ["-p", "emulator.pytest_plugin"]
+    if "no:ieha" in how:
+        args += ["-p", "no:ieha"]
+    pytester.makepyfile(test_old=OLD_NAME_TEST)
+    res = run_inner(pytester, *args, "--ieha-seed", "4")
+    res.assert_outcomes(passed=1)
