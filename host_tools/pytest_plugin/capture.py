@@ -18,8 +18,8 @@ if TYPE_CHECKING:  # imported lazily at run time: the plugin loads in every pyte
 __all__ = ["MAX_KEPT_FRAMES", "RECEIVE_BUFFER", "TraceCapture"]
 
 MAX_KEPT_FRAMES = 500_000  # in memory for the plot (~2 min of one joint at 1 kHz); the file has them all
-#: udp_multicast socket buffer of the listener, so that one starved of CPU for a while (a loaded CI machine,
-#: a fast-mode loop holding the GIL) does not lose datagrams
+#: receive buffer of the listener's socket (udp_multicast, socketcan; best effort, dbc.bus), so that a
+#: listener starved of CPU for a while (a loaded CI machine, a fast-mode loop holding the GIL) loses nothing
 RECEIVE_BUFFER = 8 << 20
 
 
