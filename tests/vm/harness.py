@@ -42,7 +42,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 GUEST_TESTS = "tests/vm/guest"
 #: The guest's pytest loads only these plugins (PYTEST_DISABLE_PLUGIN_AUTOLOAD): importing hypothesis and
 #: xdist under TCG costs half a minute and no guest test uses them.
-GUEST_PLUGINS = ("-p", "pytest_timeout", "-p", "emulator.pytest_plugin")
+GUEST_PLUGINS = ("-p", "pytest_timeout", "-p", "host_tools.pytest_plugin")
 
 #: Modules loaded by the initramfs, in dependency order after closure (computed from each module's .modinfo).
 #: virtio + 9p mount the host root; overlay makes it writable in RAM; can/vcan give real SocketCAN.
