@@ -323,12 +323,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     from .record import RCVBUF
 
     spec, bus = _open_bus(args, rcvbuf=RCVBUF)  # a stalled loop must not lose feedback in the socket
-    rxp = None
-    if not args.log:  # a --log keeps everything on the bus; else accept only what the loop consumes
-        from dbc.ids import controller_rx_ids
-        from dbc.rxfilter import RxPath
-
-        rxp = RxPath(bus, controller_rx_ids(args.nodes))
     cfg = track.TrackConfig(
         nodes=args.nodes,
         trajectories=trajs,
@@ -344,6 +338,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         e2e_max_delta=args.e2e_max_delta,
         progress=_progress_default() if args.progress is None else args.progress,
         on_wait=lambda line: info(args, f"ieha-ctl track: {line}"),
+        rx_filter=not args.log,  # a --log keeps everything on the bus; else only what the loop consumes
     )
     log = None
     try:
@@ -373,8 +368,6 @@ def cmd_track(args: argparse.Namespace) -> int:
             n = log.close()
             info(args, f"log: {n} frames written to {args.log}")
         bus.shutdown()
-    if rxp is not None:  # frames the acceptance filter kept from the loop (none on SocketCAN: the kernel's)
-        result.update(rx_filter=rxp.method, filtered_frames=rxp.discarded, kernel_dropped=rxp.drops())
     failed = []
     if args.max_rms is not None and not result["rms_error_m"] <= args.max_rms:
         failed.append(f"rms error {result['rms_error_m']:.3g} m > {args.max_rms:g} m")

@@ -1,8 +1,10 @@
 """``ieha-ctl track``: the robot's joint controller for one or more IEHA nodes.
 
 Each tick it reads the nodes' Feedback, runs :class:`host_tools.controller.PositionController` against the
-reference trajectory, and sends each node a Command (Mode SPOOL_POSITION, X* = SpoolPositionSetpoint) with a
-fresh alive counter and CRC (``dbc.e2e.E2ESender``). Around the run it follows the device state machine:
+reference trajectory, and sends each node a Command (Mode SPOOL_POSITION, X* = SpoolPositionSetpoint). The bus
+side — E2E signing and checking, SYNC, decoding, the acceptance filter, Tick bookkeeping — is
+:class:`host_tools.client.IEHAClient`'s; this module keeps the control law, the trajectories, the timing loop
+and the report. Around the run it follows the device state machine:
 wait out BOOT, reset a FAULT with a FaultReset rising edge while in Mode DISABLED, enable by commanding
 SPOOL_POSITION, and leave the devices DISABLED at the end.
 
@@ -32,7 +34,7 @@ from typing import Any
 import can
 import numpy as np
 
-from . import protocol
+from .client import BOOT, ENABLED, FAULT, MODE_DISABLED, MODE_SPOOL, IEHAClient, NodeView
 from .controller import Gains, PositionController
 from .jitter import stats
 from .response import step_metrics
@@ -51,8 +53,6 @@ FAULT_NAMES = {
     8: "SUPPLY_PRESSURE_LOSS",
     9: "INVALID_SETPOINT",
 }
-BOOT, DISABLED, ENABLED, FAULT = 0, 1, 2, 3
-
 # Timeouts (s). Each guards against a device that is really absent or gone, never a slow one: a freshly
 # started emulator takes seconds to import and boot (more on a loaded machine), and a loaded machine can
 # stall either process for a good fraction of a second.
@@ -60,7 +60,6 @@ CONNECT_TIMEOUT = 30.0  # no answer (or still BOOT) at the start -> "no feedback
 WAIT_REPORT_S = 3.0  # while connecting, "waiting for node 1 on ..." this often
 LOST_TIMEOUT = 5.0  # no feedback at all during the run -> "lost during the run"
 SYNC_FEEDBACK_TIMEOUT = 2.0  # --sync: feedback k not there after this -> counted missed (a lost SYNC)
-MODE_DISABLED, MODE_SPOOL = 0, 1
 
 
 class TrackError(RuntimeError):
@@ -96,182 +95,52 @@ class TrackConfig:
     spin_margin: float = 200e-6  # free-running: sleep until this long before a deadline, then spin
     progress: bool = False
     on_wait: Callable[[str], None] | None = None  # told "waiting for node 1 on ..." while connecting
-
-
-@dataclass
-class NodeLink:
-    """What the controller knows about one node."""
-
-    node: int
-    y: float = math.nan
-    v: float = math.nan
-    state: int | None = None
-    tick: int | None = None  # raw Tick of the newest feedback
-    t_fb: float = 0.0  # monotonic time of the newest feedback
-    t_rx: float = 0.0  # its receive timestamp (bus clock)
-    fb_count: int = 0
-    missed: int = 0
-    stale: int = 0  # feedback of an older tick than one already received (free-running)
-    fault_code: int | None = None
-    fault_data: float | None = None
-    rejections: Counter = field(default_factory=Counter)
-    sync_offset: int | None = None  # --sync: device tick − our SYNC number (mod Tick range)
-    got_tick: bool = False  # --sync: feedback of the current tick arrived
-    diag: dict[str, float] = field(default_factory=dict)
+    rx_filter: bool = True  # accept only the nodes' device frames (off: e.g. a --log keeps the whole bus)
 
 
 class Controller:
-    """The bus side of ``track``: codec, E2E, frame log, and the tick procedures of both modes."""
+    """track's device procedures (connect, fault reset, disable) over the robot-side client."""
 
     def __init__(self, bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None):
-        from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender
-
-        self._decoded_type = Decoded
-        self.bus = bus
         self.cfg = cfg
         self.bus_name = bus_name
-        self.log = log  # BackgroundWriter or None
-        self.codec = Codec(fd=cfg.fd)
-        self.sender = E2ESender()
-        self.receiver = E2EReceiver(max_delta=cfg.e2e_max_delta)
-        self.links = {n: NodeLink(n) for n in cfg.nodes}
-        self.tick_modulo = 1 << self._tick_bits()
-        self.sync_k = 0
-        self.fault_reset = dict.fromkeys(cfg.nodes, 0)
-        self.foreign = 0
-        self.period = 1.0 / cfg.rate
-        self._want = {
-            protocol.frame_id(f, n): (f, n)
-            for n in cfg.nodes
-            for f in ("Feedback", "Heartbeat", "Emergency", "Diagnostics")
-            if not (f == "Diagnostics" and cfg.fd)
-        }
+        self.log = log  # BackgroundWriter or None: every frame sent, and what the client saw of the bus
+        self.client = IEHAClient(
+            bus,
+            cfg.nodes,
+            mode="lockstep" if cfg.sync else "realtime",
+            fd=cfg.fd,
+            e2e_max_delta=cfg.e2e_max_delta,
+            rate=cfg.rate,
+            saturate=True,
+            keep_history=False,
+            tap=log.put if log is not None else None,
+            bus_name=bus_name,
+            send_timeout=0.01,
+            accept_filter=cfg.rx_filter,
+        )
+        self.client.sync_counter = 1  # track's SYNCs count from 1 (as its traces always had them)
+        self.links: dict[int, NodeView] = self.client.links
+        self.fault_reset = dict.fromkeys(cfg.nodes, False)
+        self.period = self.client.period
 
-    def _tick_bits(self) -> int:
-        info = self.codec.message("Feedback", self.cfg.nodes[0])
-        return int(info.cantools.get_signal_by_name("Tick").length)
-
-    # ------------------------------------------------------------------ frames
-    def _send(self, msg: can.Message) -> None:
-        # stamped before sending: an answer to this frame can never carry an earlier receive timestamp
-        msg.timestamp = time.time()
-        try:
-            self.bus.send(msg, timeout=0.01)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise TrackError(f"cannot send on {self.bus_name}: {exc}") from None
-        if self.log is not None:
-            self.log.put(msg)
+    @property
+    def foreign(self) -> int:
+        return self.client.foreign
 
     def send_sync(self) -> None:
-        self.sync_k += 1
-        for link in self.links.values():
-            link.got_tick = False
-        self._send(self.codec.encode("Sync", 0, {"SyncCounter": self.sync_k % 65536}))
+        self.client.sync()
 
     def send_command(self, node: int, mode: int, x_cmd: float = 0.0) -> None:
-        signals = {"Mode": mode, "FaultReset": self.fault_reset[node], "SpoolPositionSetpoint": x_cmd}
-        self._send(self.codec.encode_si("Command", node, signals, self.sender, saturate=True))
+        self.client.command(node, mode, x_cmd, self.fault_reset[node])
 
     def poll(self, timeout: float) -> int:
         """Process frames until ``timeout`` (s) passes with nothing new; 0 drains what is queued."""
-        n = 0
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = max(0.0, deadline - time.monotonic())
-            try:
-                msg = self.bus.recv(remaining)
-            except (can.CanError, OSError, ValueError) as exc:
-                raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
-            if msg is None:
-                return n
-            n += 1
-            self._handle(msg)
-            if remaining == 0.0:
-                continue
+        return self.client.drain(timeout)
 
     def wait_feedback_tick(self, timeout: float) -> list[int]:
         """--sync: process frames until every node has this tick's feedback; returns the nodes that missed."""
-        deadline = time.monotonic() + timeout
-        while not all(link.got_tick for link in self.links.values()):
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            try:
-                msg = self.bus.recv(remaining)
-            except (can.CanError, OSError, ValueError) as exc:
-                raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
-            if msg is not None:
-                self._handle(msg)
-        # the deadline can pass while *this* process was stalled, the answer queued: read it before "missed"
-        while not all(link.got_tick for link in self.links.values()):
-            try:
-                msg = self.bus.recv(0.0)
-            except (can.CanError, OSError, ValueError) as exc:
-                raise TrackError(f"receive failed on {self.bus_name}: {exc}") from None
-            if msg is None:
-                break
-            self._handle(msg)
-        return [n for n, link in self.links.items() if not link.got_tick]
-
-    def _handle(self, msg: can.Message) -> None:
-        key = self._want.get(msg.arbitration_id)
-        if key is None:
-            cls = protocol.classify(msg.arbitration_id)
-            if cls is None or cls[0] not in protocol.HOST_FUNCTIONS:
-                self.foreign += 1
-                if self.log is not None:
-                    self.log.put(msg)
-            return  # our own frames echoed back (udp_multicast) are logged when sent
-        if self.log is not None:
-            self.log.put(msg)
-        function, node = key
-        link = self.links[node]
-        res = self.codec.decode_si(msg, self.receiver)
-        if not isinstance(res, self._decoded_type):
-            link.rejections[str(res.reason)] += 1
-            return
-        s = res.signals
-        if function == "Feedback":
-            self._feedback(link, s, msg.timestamp)
-        elif function == "Heartbeat":
-            link.fault_code = int(s.get("FaultCode", 0))
-            if link.state is None:
-                link.state = int(s.get("State", 0))
-        elif function == "Emergency":
-            link.fault_code = int(s.get("FaultCode", 0))
-            link.fault_data = float(s.get("FaultData", math.nan))
-        else:
-            link.diag.update(s)
-
-    def _feedback(self, link: NodeLink, s: dict[str, Any], t_rx: float) -> None:
-        now = time.monotonic()
-        tick = int(s["Tick"])
-        if link.tick is not None and not self.cfg.sync:
-            # unwrap the Tick around the newest one by the receive timestamps (not by our processing
-            # time: frames may wait while we compute): of step + j·M the one nearest to the elapsed time
-            m = self.tick_modulo
-            elapsed = (t_rx - link.t_rx) / self.period
-            step = (tick - link.tick) % m
-            step += round((elapsed - step) / m) * m
-            if step <= 0:  # an older tick arriving late (or a repeat): never let it overwrite newer data
-                link.stale += 1
-                return
-            if step > 1:
-                link.missed += step - 1
-        link.tick = tick
-        link.t_fb = now
-        link.t_rx = t_rx
-        link.y = float(s["Position"])
-        link.v = float(s["Velocity"])
-        link.state = int(s["State"])
-        link.fb_count += 1
-        if "Eccentricity" in s:
-            link.diag.update({k: s[k] for k in ("Eccentricity", "SpoolPosition", "CoilCurrent") if k in s})
-        if self.cfg.sync:
-            if link.sync_offset is None:
-                link.sync_offset = (tick - self.sync_k) % self.tick_modulo
-            if (self.sync_k + link.sync_offset - tick) % self.tick_modulo == 0:
-                link.got_tick = True
+        return self.client.wait_tick(timeout)
 
     # ------------------------------------------------------------------ ticks
     def idle_tick(self, mode: int = MODE_DISABLED, x: dict[int, float] | None = None) -> list[int]:
@@ -307,14 +176,8 @@ class Controller:
             missing = self.idle_tick()
             silent = [n for n, link in self.links.items() if link.fb_count == 0]
             booting = [n for n, link in self.links.items() if link.state in (None, BOOT)]
-            if self.cfg.sync:
-                if missing:
-                    in_step = 0
-                    for n in missing:  # re-calibrate the offset on the next feedback
-                        if self.links[n].fb_count:
-                            self.links[n].sync_offset = None
-                else:
-                    in_step += 1
+            if self.cfg.sync:  # a missing node's offset is re-taken on its next feedback (the client's)
+                in_step = 0 if missing else in_step + 1
             if not silent and not booting and (not self.cfg.sync or in_step >= 3):
                 break
             now = time.monotonic()
@@ -382,7 +245,14 @@ class Controller:
 
 def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> dict[str, Any]:
     """Run the whole tracking experiment and return the result dict (see module docstring)."""
-    ctl = Controller(bus, cfg, bus_name, log)
+    try:
+        return _run(Controller(bus, cfg, bus_name, log))
+    except ConnectionError as e:  # the client's "cannot send on ..." / "receive failed on ..."
+        raise TrackError(str(e)) from None
+
+
+def _run(ctl: Controller) -> dict[str, Any]:
+    cfg, bus_name = ctl.cfg, ctl.bus_name
     ctl.connect()
     nodes = cfg.nodes
     n_nodes = len(nodes)
@@ -435,12 +305,8 @@ def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> d
             missing = ctl.wait_feedback_tick(cfg.feedback_timeout)
             rtt[i] = time.monotonic() - t_start
             ctl.poll(0.0)  # the rest of the tick's burst (Diagnostics, Heartbeat) before the next SYNC
-            for n in missing:
+            for n in missing:  # (the client re-anchors the SYNC↔Tick offset on the next feedback)
                 missed_sync[nodes.index(n)] += 1
-                # the device may have missed our SYNC (a full receive buffer drops frames): its tick count
-                # then lags ours for good, so re-anchor the SYNC↔Tick offset on the next feedback (as connect
-                # does) instead of waiting out every later tick
-                ctl.links[n].sync_offset = None
             y_now = np.array([ctl.links[n].y for n in nodes])
             err[i] = y_ref_all[i] - y_now
         else:
@@ -522,6 +388,9 @@ def run(bus: can.BusABC, cfg: TrackConfig, bus_name: str = "bus", log=None) -> d
         "gains": cfg.gains.__dict__,
         "fault": fault,
     }
+    rx = ctl.client.rx
+    if rx is not None:  # frames the acceptance filter kept from the loop (none on SocketCAN: the kernel's)
+        result.update(rx_filter=rx.method, filtered_frames=rx.discarded, kernel_dropped=rx.drops())
     if fault is not None:
         data = f", FaultData {fault['data']:g}" if fault.get("data") is not None else ""
         raise TrackError(

@@ -1,67 +1,57 @@
-"""A minimal joint controller for the emulator's own tests (host_tools has the real one)."""
+"""The emulator tests' closed loop: a P position law on the robot-side client (host_tools.client).
+
+The client (frames only, no bus) signs the Commands, numbers the SYNCs and decodes and E2E-checks the
+devices' frames; this module adds only the control law the tests drive the emulator with.
+"""
 
 from __future__ import annotations
 
 import can
 
-from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender
-from firmware_model.types import Mode
+from dbc.codec import Decoded
+from host_tools.client import FAULT, MODE_DISABLED, MODE_SPOOL, IEHAClient
 
 E_MAX = 2.5e-4  # m, Appendix I: the spool setpoint saturates here
 
 
-class MiniController:
-    """P position loop: spool setpoint X* = Kp (Y* - Y), clipped to ±E_max (SPOOL_POSITION mode)."""
+class PositionLaw:
+    """P position loop X* = Kp (Y* - Y), clipped to ±E_max (SPOOL_POSITION), over ``client``.
+
+    ``target[node]`` is Y* [m] (None: hold the first position seen). A node in FAULT (e.g. a watchdog trip
+    on a loaded machine) is commanded DISABLED with FaultReset toggled, a rising edge every second tick.
+    """
 
     def __init__(self, nodes=(1,), kp: float = 0.25, fd: bool = False) -> None:
-        self.codec = Codec(fd=fd)
-        self.tx = E2ESender()
-        self.rx = E2EReceiver(3)
+        self.client = IEHAClient(None, nodes, fd=fd)
         self.kp = kp
-        self.target = dict.fromkeys(nodes)
-        self.position: dict[int, float] = {}
-        self.feedback: dict[int, list[dict]] = {n: [] for n in nodes}
-        self.sync = 0
-        self.state: dict[int, int] = {}
-        self._reset_phase: dict[int, int] = dict.fromkeys(nodes, 0)
+        self.target: dict[int, float | None] = dict.fromkeys(self.client.nodes)
+        self._reset_phase = dict.fromkeys(self.client.nodes, False)
         self.resets = 0
 
+    @property
+    def position(self) -> dict[int, float]:
+        """Y [m] of each node's newest Feedback."""
+        return {n: link.y for n, link in self.client.links.items() if link.fb_count}
+
     def observe(self, msg: can.Message) -> Decoded | None:
-        res = self.codec.decode_si(msg, self.rx)
-        if isinstance(res, Decoded) and res.function == "Feedback" and res.node in self.feedback:
-            self.position[res.node] = res.signals["Position"]
-            self.state[res.node] = int(res.signals["State"])
-            self.feedback[res.node].append(res.signals)
+        """Give the client a device frame; the decoded Feedback of one of our nodes, else None."""
+        res = self.client.observe(msg)
+        if isinstance(res, Decoded) and res.function == "Feedback":
             if self.target[res.node] is None:
                 self.target[res.node] = res.signals["Position"]
             return res
         return None
 
     def command(self, node: int) -> can.Message:
-        if self.state.get(node) == 3:  # FAULT (e.g. a watchdog trip on a loaded machine): reset it
-            self._reset_phase[node] ^= 1
+        """This tick's Command frame for ``node``."""
+        if self.client.links[node].state == FAULT:
+            self._reset_phase[node] = not self._reset_phase[node]
             self.resets += self._reset_phase[node]
-            return self.codec.encode_si(
-                "Command",
-                node,
-                {
-                    "Mode": int(Mode.DISABLED),
-                    "FaultReset": self._reset_phase[node],
-                    "SpoolPositionSetpoint": 0.0,
-                },
-                self.tx,
-            )
+            return self.client.command_frame(node, MODE_DISABLED, 0.0, self._reset_phase[node])
         y = self.position.get(node)
         tgt = self.target[node]
         x = 0.0 if y is None or tgt is None else max(-E_MAX, min(E_MAX, self.kp * (tgt - y)))
-        return self.codec.encode_si(
-            "Command",
-            node,
-            {"Mode": int(Mode.SPOOL_POSITION), "FaultReset": 0, "SpoolPositionSetpoint": x},
-            self.tx,
-        )
+        return self.client.command_frame(node, MODE_SPOOL, x)
 
     def sync_frame(self) -> can.Message:
-        m = self.codec.encode("Sync", 0, {"SyncCounter": self.sync % 65536})
-        self.sync += 1
-        return m
+        return self.client.sync_frame()

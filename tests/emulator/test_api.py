@@ -12,7 +12,7 @@ import pytest
 from emulator.api import Emulator
 from firmware_model.types import DeviceState, FaultCode
 
-from .helpers import MiniController
+from .helpers import PositionLaw
 
 _chan = itertools.count()
 
@@ -22,7 +22,7 @@ def channel():
 
 
 def test_bus_free_fast_closed_loop_inject_and_force():
-    ctl = MiniController()
+    ctl = PositionLaw()
     with Emulator(bus=None, mode="fast", seed=4) as emu:
         for k in range(400):
             if k == 100:
@@ -58,7 +58,7 @@ def test_fast_mode_on_a_virtual_bus_with_an_in_process_controller():
     ch = channel()
     with Emulator(interface="virtual", channel=ch, mode="fast", nodes=[1, 2], seed=1) as emu:
         bus = can.Bus(interface="virtual", channel=ch)
-        ctl = MiniController(nodes=(1, 2))
+        ctl = PositionLaw(nodes=(1, 2))
         try:
             for k in range(500):
                 if k == 100:
@@ -80,7 +80,7 @@ def test_lockstep_on_a_virtual_bus_driven_from_another_thread():
     ch = channel()
     with Emulator(interface="virtual", channel=ch, mode="lockstep") as emu:
         bus = can.Bus(interface="virtual", channel=ch)
-        ctl = MiniController()
+        ctl = PositionLaw()
         stop = threading.Event()
 
         def controller():
@@ -129,7 +129,7 @@ def test_realtime_thread_and_clean_stop_on_exception():
 
 
 def test_watchdog_trip_visible_in_state():
-    ctl = MiniController()
+    ctl = PositionLaw()
     with Emulator(bus=None, mode="fast") as emu:
         emu.run_until(lambda e: e.state(1)["state"] == DeviceState.DISABLED, timeout_ticks=500)
         for _ in range(20):

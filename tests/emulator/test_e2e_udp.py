@@ -13,7 +13,7 @@ import pytest
 from emulator.sim import replay_commands
 
 from .conftest import PY, ROOT
-from .helpers import MiniController
+from .helpers import PositionLaw
 
 pytestmark = pytest.mark.e2e
 
@@ -26,7 +26,7 @@ def wait_for_feedback(bus, ctl, node=1, timeout=30.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         m = bus.recv(0.2)
-        if m is not None and ctl.observe(m) is not None and ctl.feedback[node]:
+        if m is not None and ctl.observe(m) is not None and ctl.client.history[node]:
             return
     raise AssertionError("no feedback from the emulator")
 
@@ -37,7 +37,7 @@ def test_realtime_closed_loop_tracks_a_step_then_sigterm(procs, udp_bus_args, tm
     bus = open_bus(group, port)
     try:
         emu = procs([PY, "-m", "emulator", "run", *args, "--nodes", "1", "--metrics", str(metrics)])
-        ctl = MiniController()
+        ctl = PositionLaw()
         wait_for_feedback(bus, ctl)
         first_line = emu.stderr.readline()
         assert first_line.startswith("ieha-emu: bus udp_multicast channel " + group)
@@ -132,7 +132,7 @@ def test_lockstep_across_processes_replays_bit_exactly_in_process(procs, udp_bus
     sent, fb = [], []
     try:
         procs([PY, "-m", "emulator", "run", *args, "--mode", "lockstep", "--seed", "11"])
-        ctl = MiniController()
+        ctl = PositionLaw()
         # Handshake: SYNCs until one is answered. The emulator was not listening for the first few (lost);
         # every SYNC it did see produced exactly one Feedback, so after a quiet moment the number of
         # Feedback frames received says how many of the last handshake SYNCs it processed.
@@ -215,7 +215,7 @@ def test_garbage_on_the_bus_does_not_disturb_a_closed_loop(procs, udp_bus_args, 
     fuzzer = threading.Thread(target=fuzz, daemon=True)
     try:
         emu = procs([PY, "-m", "emulator", "run", *args, "--metrics", str(metrics)])
-        ctl = MiniController()
+        ctl = PositionLaw()
         wait_for_feedback(bus, ctl)
         fuzzer.start()
         n_fb = 0

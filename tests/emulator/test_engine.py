@@ -14,12 +14,12 @@ from dbc.codec import Codec, Decoded
 from emulator.engine import Engine
 from emulator.sim import replay_commands
 
-from .helpers import MiniController
+from .helpers import PositionLaw
 
 
 def closed_loop(
     engine: Engine,
-    ctl: MiniController,
+    ctl: PositionLaw,
     ticks: int,
     step_at: int = 100,
     step: float = 3e-3,
@@ -43,12 +43,12 @@ def closed_loop(
 
 def test_closed_loop_tracks_a_step_and_feedback_carries_the_tick():
     eng = Engine([1, 2], seed=1)
-    ctl = MiniController(nodes=(1, 2))
+    ctl = PositionLaw(nodes=(1, 2))
     _, out = closed_loop(eng, ctl, 900)
     for n in (1, 2):
         assert abs(ctl.position[n] - ctl.target[n]) < 2e-4, (n, ctl.position[n], ctl.target[n])
         assert abs(eng.state(n)["Y"] - ctl.target[n]) < 3e-4
-    ticks = [f["Tick"] for f in ctl.feedback[1]]
+    ticks = [f["Tick"] for f in ctl.client.history[1]]
     assert ticks[:10] == [k % 8 for k in range(10)]  # Feedback of tick k carries Tick = k (3-bit signal)
     assert eng.counters["rx.sync"] == 900 and eng.counters["rx.command"] == 1800
     fb = [m for m in out if m.arbitration_id == 0x181]
@@ -61,7 +61,7 @@ def test_lockstep_is_deterministic_and_replays_bit_exactly():
     runs = []
     for _ in range(2):
         eng = Engine([1], seed=7)
-        sent, out = closed_loop(eng, MiniController(), 400)
+        sent, out = closed_loop(eng, PositionLaw(), 400)
         runs.append((sent, [bytes(m.data) for m in out if m.arbitration_id == 0x181]))
     assert runs[0][1] == runs[1][1]
     # the recorded inputs, replayed bus-free, give the same payloads (what ieha-ctl verify relies on)
@@ -76,11 +76,12 @@ def test_lockstep_is_deterministic_and_replays_bit_exactly():
 def test_commands_are_latched_per_tick_last_valid_wins():
     codec = Codec()
     eng = Engine([1])
-    ctl = MiniController()
+    ctl = PositionLaw()
     for _ in range(60):  # through BOOT
         eng.tick([ctl.command(1), ctl.sync_frame()])
-    a = codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": 1e-4}, ctl.tx)
-    b = codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": -1e-4}, ctl.tx)
+    tx = ctl.client.sender  # the same alive counter as the loop's Commands
+    a = codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": 1e-4}, tx)
+    b = codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": -1e-4}, tx)
     eng.tick([a, b])
     assert eng.counters["rx.command_superseded"] == 1
     assert eng.state(1)["drive_setpoint"] == pytest.approx(-1e-4)
@@ -89,7 +90,7 @@ def test_commands_are_latched_per_tick_last_valid_wins():
 def test_rejections_are_counted_and_passed_to_the_firmware():
     codec = Codec()
     eng = Engine([1])
-    ctl = MiniController()
+    ctl = PositionLaw()
     good = ctl.command(1)
     bad_crc = can.Message(
         arbitration_id=good.arbitration_id,
@@ -151,10 +152,10 @@ def test_garbage_does_not_disturb_a_closed_loop():
         return out
 
     clean = Engine([1], seed=2)
-    ctl0 = MiniController()
+    ctl0 = PositionLaw()
     closed_loop(clean, ctl0, 700)
     noisy = Engine([1], seed=2)
-    ctl1 = MiniController()
+    ctl1 = PositionLaw()
     # garbage after the real command of each tick: a frame that slipped through would be the one latched
     _, out = closed_loop(noisy, ctl1, 700, extra=garbage)
     assert abs(ctl1.position[1] - ctl1.target[1]) < 2e-4
@@ -169,7 +170,7 @@ def test_simulate_batch_matches_single_runs_and_spans_more_than_16_sets():
     from firmware_model.params import IEHAParams
 
     eng = Engine([1], seed=7)
-    sent, _ = closed_loop(eng, MiniController(), 200)
+    sent, _ = closed_loop(eng, PositionLaw(), 200)
     cmds = commands_from_frames(sent, 1)
     assert len(cmds) == 200 and sum(c is not None for c in cmds.commands) == 200
     base = IEHAParams()
@@ -185,7 +186,7 @@ def test_simulate_batch_matches_single_runs_and_spans_more_than_16_sets():
 
 def test_bus_timing_paces_frames_by_id_at_wire_speed():
     eng = Engine([1, 2, 3], bus_timing=True, bitrate=125_000)
-    ctl = MiniController(nodes=(1, 2, 3))
+    ctl = PositionLaw(nodes=(1, 2, 3))
     for _ in range(9):  # the last, tick 8, is due for Diagnostics of node 2 ((k + n) % 10 == 0)
         sched = eng.tick_scheduled([ctl.sync_frame()])
     ids = [m.arbitration_id for _, m in sched]
@@ -224,7 +225,7 @@ def test_parameter_access_changes_the_feedback_rate():
 def test_watchdog_trip_sends_an_emergency():
     codec = Codec()
     eng = Engine([1])
-    ctl = MiniController()
+    ctl = PositionLaw()
     out = []
     for k in range(120):
         frames = [ctl.command(1)] if k < 80 else []

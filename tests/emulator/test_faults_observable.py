@@ -10,7 +10,7 @@ from emulator.engine import Engine
 from emulator.faults import make_fault
 from firmware_model.types import DeviceState, FaultCode
 
-from .helpers import MiniController
+from .helpers import PositionLaw
 
 FB = 0x181
 
@@ -18,7 +18,7 @@ FB = 0x181
 def run(faults, ticks=250, nodes=(1,), seed=3, hold=True):
     """Closed loop holding position (lock-step, bus-free); returns (engine, [(tick, frames)], controller)."""
     eng = Engine(list(nodes), seed=seed, faults=[make_fault(f) for f in faults])
-    ctl = MiniController(nodes=nodes)
+    ctl = PositionLaw(nodes=nodes)
     per_tick = []
     for k in range(ticks):
         frames = [ctl.command(n) for n in nodes] + [ctl.sync_frame()]
@@ -132,7 +132,7 @@ def test_sensor_bias_noise_stuck():
 
 def _spool_after_a_step(eng: Engine) -> list[float]:
     """X over 300 ticks of a closed loop whose target steps by 5 mm at tick 100."""
-    ctl = MiniController()
+    ctl = PositionLaw()
     xs = []
     for k in range(300):
         if k == 100:

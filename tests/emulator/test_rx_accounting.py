@@ -11,7 +11,7 @@ from emulator.api import Emulator
 from emulator.app import Run
 
 from .conftest import unique_udp
-from .helpers import MiniController
+from .helpers import PositionLaw
 
 
 def _spoof(node: int = 1) -> can.Message:
@@ -53,7 +53,7 @@ def test_two_devices_with_the_same_node_id_see_each_other():
 
 def test_udp_echoes_recognised_by_content_foreign_filtered_spoof_counted():
     group, port = unique_udp()
-    ctl = MiniController(nodes=(1,))
+    ctl = PositionLaw(nodes=(1,))
     with Emulator(
         interface="udp_multicast", channel=group, bus_kwargs={"port": port}, nodes=[1], mode="fast"
     ) as emu:
