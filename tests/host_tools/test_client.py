@@ -156,3 +156,42 @@ def test_foreign_flood_on_udp_multicast(accept_filter):
         finally:
             bus.shutdown()
             flood.shutdown()
+
+
+def test_track_on_udp_multicast_filters_a_foreign_flood():
+    """``track --sync`` builds its client with the filter: foreign frames sent all through the run are
+    dropped as datagrams, none is counted as foreign or missed, and the loop tracks as without them."""
+    import threading
+
+    from host_tools import track, trajectories
+
+    where = _udp()
+    ids = _foreign_ids(4000, seed=12)
+    stop = threading.Event()
+    sent = [0]
+
+    def flood_thread(bus: can.BusABC) -> None:
+        while not stop.is_set() and sent[0] < len(ids):
+            for aid in ids[sent[0]:sent[0] + 20]:
+                bus.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+            sent[0] += 20
+            time.sleep(0.002)
+
+    cfg = track.TrackConfig(nodes=[1], trajectories={1: trajectories.parse("sine:0.001:2")}, duration=0.5,
+                            sync=True, connect_timeout=60.0)
+    with Emulator(mode="lockstep", seed=6, **where) as emu:
+        bus, flood = _open(where), _open(where)
+        t = threading.Thread(target=flood_thread, args=(flood,), daemon=True)
+        try:
+            t.start()
+            r = track.run(bus, cfg, "udp")
+        finally:
+            stop.set()
+            t.join(10)
+            bus.shutdown()
+            flood.shutdown()
+        assert emu.tick >= 500
+    assert r["ok"] and r["ticks"] == 500 and r["missed_feedback"] == 0
+    assert r["rx_filter"] == "datagram" and r["foreign_frames"] == 0 and r["e2e_rejections"]["total"] == 0
+    assert r["filtered_frames"] > 0  # the flood was there while the loop ran
+    assert r["rms_error_m"] < 0.1e-3
