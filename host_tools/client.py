@@ -44,7 +44,7 @@ import can
 
 from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, Rejection
 from dbc.ids import HOST_FUNCTIONS, NODES, classify, controller_rx_ids
-from dbc.rxfilter import RxPath
+from dbc.rxfilter import ECHO_WINDOW_NS, RxPath
 
 if TYPE_CHECKING:
     from emulator.api import Emulator
@@ -184,7 +184,9 @@ class IEHAClient:
         accepted = controller_rx_ids(self.nodes)
         self._want = {i: self.codec.by_id[i] for i in accepted if i in self.codec.by_id}
         self.rx = RxPath(bus, accepted) if bus is not None and accept_filter else None
-        self._echo_wanted = 0  # fast mode on a looping bus: own sends that must come back before a tick
+        self._unechoed: list[int] = []  # fast mode, looping bus: monotonic_ns of sends since the last wait
+        self._sync_msg: can.Message | None = None  # the newest SYNC sent
+        self._echo_base = 0  # rx.own_echo when that wait ended (every earlier send was back by then)
 
     # ------------------------------------------------------------------ frames (no bus needed)
     def command_frame(self, node: int, mode: int, setpoint: float = 0.0, fault_reset: bool = False
@@ -305,8 +307,8 @@ class IEHAClient:
                 bus.send(msg, timeout=self.send_timeout)
         except (can.CanError, OSError, ValueError) as exc:
             raise ConnectionError(f"cannot send on {self.bus_name}: {exc}") from exc
-        if self.rx is not None and self.rx.echoes:
-            self._echo_wanted += 1
+        if self.rx is not None and self.rx.echoes and self.mode == "fast":
+            self._unechoed.append(time.monotonic_ns())
         if self.tap is not None:
             self.tap(msg)
         return msg
@@ -338,7 +340,8 @@ class IEHAClient:
 
     def sync(self) -> can.Message:
         """Send :meth:`sync_frame`."""
-        return self.send(self.sync_frame())
+        self._sync_msg = self.send(self.sync_frame())
+        return self._sync_msg
 
     def poll(self, timeout: float = 0.0) -> list[Decoded]:
         """Read what the bus holds (waiting up to ``timeout`` s for the first frame); returns it decoded."""
@@ -442,21 +445,38 @@ class IEHAClient:
         """A bus that loops our sends back (udp_multicast): once they are all back in our socket, the kernel
         has put them into the emulator's socket too, so the tick it runs next takes them."""
         rx = self.rx
-        if rx is None:
-            if type(self.bus).__name__ == "UdpMulticastBus":
-                raise RuntimeError("fast mode on udp_multicast needs the acceptance filter (own echoes)")
+        if rx is None:  # unfiltered: our SYNC comes back as a frame (after the Commands sent before it)
+            if type(self.bus).__name__ == "UdpMulticastBus" and self._sync_msg is not None:
+                self._wait_frame(self._sync_msg)
             return
-        if not rx.echoes:
+        if not rx.echoes or not self._unechoed:
             return
+        # RxPath forgets a send it has not seen back within ECHO_WINDOW_NS (the kernel dropped it): expect
+        # only those it still remembered when the last frame (our SYNC) went out
+        last = self._unechoed[-1]
+        want = self._echo_base + sum(1 for t in self._unechoed if t + ECHO_WINDOW_NS >= last)
+        self._unechoed.clear()
         end = time.monotonic() + self.timeout
-        while rx.own_echo < self._echo_wanted:
+        while rx.own_echo < want:
             left = end - time.monotonic()
             if left <= 0:
-                raise TimeoutError(f"{self.bus_name} did not loop {self._echo_wanted - rx.own_echo} of our "
-                                   f"frames back within {self.timeout:g} s")
+                raise TimeoutError(f"{self.bus_name} did not loop {want - rx.own_echo} of our frames back "
+                                   f"within {self.timeout:g} s")
             msg = self.recv(min(left, 1e-3))  # echoes are dropped inside recv: look at the count often
             if msg is not None:
                 self.observe(msg)
+        self._echo_base = max(want, rx.own_echo)
+
+    def _wait_frame(self, sent: can.Message) -> None:
+        end = time.monotonic() + self.timeout
+        key = (sent.arbitration_id, bytes(sent.data))
+        while True:
+            msg = self.recv(max(0.0, end - time.monotonic()))
+            if msg is None:
+                raise TimeoutError(f"{self.bus_name} did not loop our SYNC back within {self.timeout:g} s")
+            if not msg.is_extended_id and (msg.arbitration_id, bytes(msg.data)) == key:
+                return
+            self.observe(msg)
 
     def _wait_sent(self, emu: Emulator, target: int) -> None:
         """Lockstep: wait until the emulator ran tick ``target`` and sent all of its frames, so that the

@@ -195,3 +195,27 @@ def test_track_on_udp_multicast_filters_a_foreign_flood():
     assert r["rx_filter"] == "datagram" and r["foreign_frames"] == 0 and r["e2e_rejections"]["total"] == 0
     assert r["filtered_frames"] > 0  # the flood was there while the loop ran
     assert r["rms_error_m"] < 0.1e-3
+
+
+@pytest.mark.parametrize("accept_filter", [True, False])
+def test_fast_mode_on_udp_multicast_latches_each_command_in_its_tick(accept_filter):
+    """Fast mode steps the emulator itself: the Command sent before step k drives tick k, and with the filter
+    every own frame udp_multicast loops back is recognised as ours (none decoded, none counted foreign)."""
+    where = _udp()
+    with Emulator(mode="fast", seed=7, **where) as emu:
+        bus = _open(where)
+        try:
+            cli = IEHAClient(bus, (1,), emulator=emu, accept_filter=accept_filter)
+            cli.enable()
+            for k in range(60):
+                x = (k % 7 - 3) * 1e-5
+                cli.spool(1, x)
+                fb = cli.step()[1]
+                assert fb["Tick"] == (emu.tick - 1) % cli.tick_modulo
+                assert emu.state(1)["drive_setpoint"] == pytest.approx(x, abs=1e-8)
+            cli.poll(0.2)
+            assert cli.foreign == 0 and cli.rejections == {}
+            if accept_filter:
+                assert cli.rx.own_echo == cli.sent + cli.sync_counter - (socket_drops(bus) or 0)
+        finally:
+            bus.shutdown()
