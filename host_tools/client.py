@@ -165,7 +165,8 @@ class IEHAClient:
         self.saturate = saturate
         self.keep_history = keep_history
         self.tap = tap
-        self.bus_name = bus_name or (f"{bus.__class__.__name__} {bus.channel_info}" if bus else "no bus")
+        where = "no bus" if bus is None else f"{type(bus).__name__} {getattr(bus, 'channel_info', '')}"
+        self.bus_name = bus_name or where.strip()
         self.send_timeout = send_timeout
         self.ticks = 0
         self.sync_counter = 0

@@ -12,7 +12,7 @@ integer nanoseconds of simulated time:
   jitter δ_j on absolute deadlines, as ``ieha-ctl track`` schedules); it sees the frames that arrived by a_j,
   and its Commands arrive at a_j + latency_j + wire time.
 
-The controller talks to the device through :class:`emulator.pytest_plugin.IEHAClient` (the one robot-side
+The controller talks to the device through :class:`host_tools.client.IEHAClient` (the one robot-side
 client: E2E-correct Commands, decoded Feedback) on :class:`SimBus`, a python-can-like bus in simulated time.
 A run is a pure function of its spec: the Engine's noise and faults draw from the run's seed, the
 controller's timing from a separate stream of the same seed, so a run is bit-reproducible on any machine
@@ -267,8 +267,7 @@ def _loop(
     spec: dict[str, Any], emu: Any, nodes: list[int], T: int, duration: float, P: int, n_win: int
 ) -> dict[str, Any]:
     """Device ticks and controller activations in time order (module docstring); the metrics."""
-    from emulator.pytest_plugin import IEHAClient
-
+    from ..client import IEHAClient
     from ..trajectories import Step, parse
 
     eng = emu.engine
