@@ -12,7 +12,6 @@ import warnings
 from typing import Any
 
 from host_tools.pytest_plugin import (
-    IEHAClient,
     IEHAOptions,
     OptionError,
     TraceCapture,
@@ -23,18 +22,10 @@ from host_tools.pytest_plugin import (
     worker_id,
     write_plot,
 )
-from host_tools.pytest_plugin.client import (
-    BOOT,
-    DISABLED,
-    ENABLED,
-    FAULT,
-    MODE_CURRENT,
-    MODE_DISABLED,
-    MODE_SPOOL,
-)
 from host_tools.pytest_plugin.options import MODES, OPTION_NAMES, TRACE_POLICIES
 
-__all__ = ["BOOT", "DISABLED", "ENABLED", "FAULT", "MODES", "MODE_CURRENT", "MODE_DISABLED", "MODE_SPOOL",
+__all__ = [  # noqa: F822 - the client's names come lazily from __getattr__
+"BOOT", "DISABLED", "ENABLED", "FAULT", "MODES", "MODE_CURRENT", "MODE_DISABLED", "MODE_SPOOL",
            "OPTION_NAMES", "TRACE_POLICIES", "IEHAClient", "IEHAOptions", "OptionError", "TraceCapture",
            "bus_spec", "isolated_channel", "resolve_options", "with_options", "worker_id",
            "write_plot"]
@@ -43,7 +34,15 @@ warnings.warn("emulator.pytest_plugin is deprecated and will be removed: use hos
               "(the pytest entry point 'ieha' loads it)", DeprecationWarning, stacklevel=2)
 
 
+_CLIENT_NAMES = ("IEHAClient", "BOOT", "DISABLED", "ENABLED", "FAULT", "MODE_CURRENT", "MODE_DISABLED",
+                 "MODE_SPOOL")
+
+
 def __getattr__(name: str) -> Any:
+    if name in _CLIENT_NAMES:  # lazily: the client imports python-can and the codec
+        import host_tools.client
+
+        return getattr(host_tools.client, name)
     if name == "shared_codec":  # lazily: host_tools.signals imports numpy
         from host_tools.signals import shared_codec
 

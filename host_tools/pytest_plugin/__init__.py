@@ -26,7 +26,6 @@ from typing import Any
 import pytest
 
 from .capture import TraceCapture
-from .client import IEHAClient
 from .fixtures import RUN, IEHARun, ieha_bus, ieha_client, ieha_emulator, ieha_options, ieha_trace
 
 # the fixtures are found on the registered plugin, this module: the private ones too
@@ -38,6 +37,14 @@ from .plot import write_plot
 __all__ = ["IEHAClient", "IEHAOptions", "OptionError", "TraceCapture", "bus_spec", "ieha_bus", "ieha_client",
            "ieha_emulator", "ieha_options", "ieha_trace", "isolated_channel", "resolve_options",
            "with_options", "worker_id", "write_plot"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "IEHAClient":  # lazily: the client imports python-can and the codec
+        from host_tools.client import IEHAClient
+
+        return IEHAClient
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -17,7 +17,6 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 from .capture import TraceCapture
-from .client import IEHAClient  # the one place the fixtures name the robot-side client
 from .isolation import bus_spec
 from .options import IEHAOptions, OptionError, resolve_options
 
@@ -26,6 +25,7 @@ if TYPE_CHECKING:
 
     from emulator.api import Emulator
     from emulator.buses import BusSpec
+    from host_tools.client import IEHAClient
 
 __all__ = ["RUN", "IEHARun", "ieha_bus", "ieha_client", "ieha_emulator", "ieha_options", "ieha_trace"]
 
@@ -141,5 +141,7 @@ def ieha_bus(ieha_emulator: Emulator, _ieha_spec: BusSpec):
 @pytest.fixture
 def ieha_client(ieha_bus: can.BusABC, ieha_emulator: Emulator, ieha_options: IEHAOptions) -> IEHAClient:
     """An :class:`IEHAClient` on ``ieha_bus`` for every node of the test."""
+    from host_tools.client import IEHAClient  # the one robot-side client (also ieha-ctl track's)
+
     return IEHAClient(ieha_bus, ieha_options.nodes, emulator=ieha_emulator, fd=ieha_options.fd)
 
