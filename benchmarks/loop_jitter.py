@@ -34,9 +34,12 @@ PY = sys.executable
 
 RECEIVER = r"""
 import json, sys, time, can, numpy as np
+from dbc.ids import frame_id
 group, port, seconds, out = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+periodic_id = int(sys.argv[5])
 bus = can.Bus(interface="udp_multicast", channel=group, port=port, fd=False)
-ts = {0x181: [], 0x7F0: []}
+FEEDBACK_1 = frame_id("Feedback", 1)
+ts = {FEEDBACK_1: [], periodic_id: []}
 print("ready", flush=True)
 end = time.monotonic() + seconds
 while time.monotonic() < end:
@@ -50,14 +53,17 @@ def stats(t):
         return None
     return {"n": int(d.size + 1), "p50": float(np.percentile(d, 50)), "p99": float(np.percentile(d, 99)),
             "p99.9": float(np.percentile(d, 99.9)), "max": float(d.max())}
-json.dump({"emulator": stats(ts[0x181]), "send_periodic": stats(ts[0x7F0])}, open(out, "w"))
+json.dump({"emulator": stats(ts[FEEDBACK_1]), "send_periodic": stats(ts[periodic_id])}, open(out, "w"))
 """
+
+#: the send_periodic reference frame: an ID outside the protocol (dbc.ids.classify gives None)
+PERIODIC_ID = 0x7F0
 
 PERIODIC = r"""
 import sys, time, can
-group, port, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+group, port, seconds, periodic_id = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 bus = can.Bus(interface="udp_multicast", channel=group, port=port, fd=False)
-task = bus.send_periodic(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False), 0.001)
+task = bus.send_periodic(can.Message(arbitration_id=periodic_id, data=bytes(8), is_extended_id=False), 0.001)
 time.sleep(seconds)
 task.stop()
 bus.shutdown()
@@ -117,7 +123,7 @@ def one_run(n: int, seconds: float, rt: bool, tmp: Path, extra: list[str] | None
     port = random.randrange(20000, 50000)
     out_rx, out_emu, out_cyc = tmp / f"rx{n}.json", tmp / f"emu{n}.json", tmp / f"cyc{n}.json"
     rx = subprocess.Popen(
-        [PY, "-c", RECEIVER, group, str(port), str(seconds + 12), str(out_rx)],
+        [PY, "-c", RECEIVER, group, str(port), str(seconds + 12), str(out_rx), str(PERIODIC_ID)],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -160,7 +166,7 @@ def one_run(n: int, seconds: float, rt: bool, tmp: Path, extra: list[str] | None
     if rt:
         cyc_cmd += ["-p", "80", "-m"]
     cyc = subprocess.Popen(cyc_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    per = subprocess.Popen([PY, "-c", PERIODIC, group, str(port), str(seconds - 4)])
+    per = subprocess.Popen([PY, "-c", PERIODIC, group, str(port), str(seconds - 4), str(PERIODIC_ID)])
     try:
         cpu0, t0 = proc_cpu(emu.pid), time.monotonic()
         wait_cpu(cyc, 60)  # cyclictest ends a moment before the emulator: the CPU window is the loop's

@@ -22,7 +22,10 @@ from pathlib import Path
 
 import can
 
+from dbc.ids import frame_id
 from host_tools import traces
+
+FEEDBACK_1 = frame_id("Feedback", 1)  # the frames sent: node 1's Feedback ID, a counter as payload
 
 
 def one(fmt: str, seconds: float, tmp: Path) -> dict:
@@ -54,7 +57,8 @@ def one(fmt: str, seconds: float, tmp: Path) -> dict:
     with can.Bus(interface="udp_multicast", channel=group, port=port, fd=False) as tx:
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
-            tx.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=sent.to_bytes(4, "big") * 2))
+            data = sent.to_bytes(4, "big") * 2
+            tx.send(can.Message(arbitration_id=FEEDBACK_1, is_extended_id=False, data=data))
             sent += 1
             time.sleep(0.001)
         rec.send_signal(signal.SIGKILL)

@@ -286,7 +286,8 @@ class ParamSpec:
     lo: float | str  # wire unit; a str names an ActuatorLimits-derived bound
     hi: float | str
     #: writable only while the drive is not ENABLED (it changes what protects the actuator), as real drives
-    #: refuse a protection change in operation (CANopen SDO abort 0x08000022, "present device state")
+    #: refuse a protection change in operation ("not in the present device state"; the wire's abort code is
+    #: the protocol layer's, dbc/)
     guarded: bool = False
 
     def to_wire(self, si: float) -> float:

@@ -20,6 +20,7 @@ from dbc import cli_types
 
 from . import buses, cli_checks
 from .identify import command as identify_command
+from .replay import FILTER_EXAMPLE
 from .study import cli as study_cli  # ieha-ctl study: its parser and command are in host_tools/study/cli.py
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     buses.add_bus_arguments(rp)
     rp.add_argument("--speed", type=_pos_float, default=1.0, help="time scale (2 = twice as fast)")
     rp.add_argument("--loop", type=_pos_int, default=1, metavar="N", help="play the trace N times")
-    rp.add_argument("--filter", metavar="IDS", help="only these IDs: 0x181,0x200-0x20F,Command,SYNC,...")
+    rp.add_argument("--filter", metavar="IDS", help=f"only these IDs: {FILTER_EXAMPLE},Feedback_N01,...")
     rp.add_argument(
         "--only-commands",
         action="store_true",

@@ -28,8 +28,13 @@ class FilterError(ValueError):
     pass
 
 
+_CMD = protocol.FUNCTION_BASE["Command"]
+#: the ``--filter`` syntax by example (IDs from dbc.ids: node 1's Feedback, the Command range)
+FILTER_EXAMPLE = f"{protocol.frame_id('Feedback', 1):#05x},{_CMD:#05x}-{_CMD + 0xF:#05x},Command,SYNC"
+
+
 def parse_filter(text: str) -> set[int]:
-    """``0x181,0x200-0x20F,Command,Feedback_N01,SYNC`` -> set of frame IDs."""
+    """IDs, ID ranges, function names and frame names (see :data:`FILTER_EXAMPLE`) -> set of frame IDs."""
     ids: set[int] = set()
     for part in (p.strip() for p in text.split(",")):
         if not part:
@@ -57,8 +62,7 @@ def parse_filter(text: str) -> set[int]:
                 raise FilterError(f"bad filter entry {part!r}") from None
         else:
             raise FilterError(
-                f"bad filter entry {part!r}: use IDs (0x181), ranges (0x200-0x20F), "
-                "functions (Command) or names (Feedback_N01, SYNC)"
+                f"bad filter entry {part!r}: use IDs, ranges, functions or names, e.g. {FILTER_EXAMPLE}"
             )
     if not ids:
         raise FilterError(f"filter {text!r} selects no IDs")
