@@ -29,6 +29,7 @@ import can
 from can.util import cast_from_string
 
 from .codec import NODES
+from .errors import BusError  # the family's bus error (dbc.errors); importable from here as before
 
 __all__ = [
     "BIT_RATE_RANGE",
@@ -68,10 +69,6 @@ DEFAULT_CHANNELS: dict[str, Any] = {
     "virtual": "ieha",
 }
 _NO_BITRATE = ("virtual", "udp_multicast", "socketcan")  # the bitrate is the interface's, not ours to set
-
-
-class BusError(RuntimeError):
-    """A bus that cannot be chosen, opened or used; the message is one line naming the bus."""
 
 
 @dataclass

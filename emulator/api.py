@@ -18,18 +18,19 @@ Options are those of ``ieha-emu run`` (bus, nodes, mode, params, seed, faults, r
 * ``mode="realtime"`` on a bus: a background thread runs the 1 kHz loop (``process=True``: a separate
   ``ieha-emu run`` process instead, so the test's own Python does not share the GIL with the loop; then
   only :meth:`metrics` after exit is available).
+* ``buses=[...]`` (``process=True``, realtime or lockstep): a robot's buses, each with its nodes, in one
+  ``ieha-emu run … --bus … --workers N|auto`` subprocess (:mod:`emulator.process_run`): the layout is
+  checked at construction, :meth:`start` returns once every bus is open, :meth:`metrics` after
+  :meth:`stop` is the merged summary (``buses``: one entry per bus; totals; ``workers``), and a worker that
+  died is a :class:`emulator.workers.WorkerError` naming its buses (from :meth:`check` and :meth:`stop`).
 
 Exiting the block (also by an exception) stops the loop within ~100 ms and closes the bus.
 """
 
 from __future__ import annotations
 
-import json
 import operator
-import os
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections import deque
@@ -39,9 +40,12 @@ from typing import Any
 
 import can
 
+from dbc.errors import IEHAError, UsageError
+
 from .app import Run, RunConfig, default_margin_us, load_firmware_params, load_params, validate_config
 from .buses import BusSpec, resolve
 from .faults import Fault, check_force, load_scenario, make_fault
+from .process_run import ProcessRun, bus_layout, command_line
 
 
 def _count(v: Any, name: str) -> int:
@@ -87,7 +91,13 @@ class Emulator:
         seed: sensor noise and fault draws.
         faults: a scenario TOML path, or Fault objects / dicts (``{"type": "drop_feedback", ...}``).
         rate: tick rate [Hz]. duration: stop by itself after this many seconds of device time.
-        process: realtime only — run ``ieha-emu run`` in a subprocess.
+        process: realtime (or lockstep with ``buses``) — run ``ieha-emu run`` in a subprocess.
+        buses: instead of ``bus``, several buses in one subprocess (``process=True``): each a ``--bus`` text
+            (``"interface=udp_multicast,channel=ff01::1:2,port=45000,nodes=1;2"``), a dict of those keys or a
+            :class:`BusSpec` with ``nodes`` (see :func:`emulator.process_run.bus_layout`); ValueError
+            (:class:`dbc.errors.UsageError`) naming the bad bus.
+        nodes_per_bus: with ``buses``, the nodes of a bus that names none: bus i hosts i·k+1 … i·k+k.
+        workers: with ``buses``, ``N`` or ``"auto"`` processes (``--workers``); None: one process.
         profile: ``"classic"`` or ``"canopen"`` (CiA 301 device layer, ``emulator.canopen``).
         allow_network: accept a udp_multicast group that leaves this host (as ``--allow-network``).
         outbox_limit: bus-free mode keeps at most this many sent frames for :meth:`received` (the oldest
@@ -99,7 +109,10 @@ class Emulator:
         self,
         bus: str | BusSpec | dict | None = "default",
         *,
-        nodes: Sequence[int] = (1,),
+        buses: Sequence[str | dict | BusSpec] | None = None,
+        nodes_per_bus: int | None = None,
+        workers: int | str | None = None,
+        nodes: Sequence[int] | None = None,
         mode: str = "realtime",
         params: Any = None,
         firmware_params: Any = None,
@@ -130,7 +143,7 @@ class Emulator:
         if isinstance(outbox_limit, bool) or not isinstance(outbox_limit, int) or outbox_limit < 0:
             raise ValueError(f"outbox_limit must be an integer >= 0, got {outbox_limit!r}")
         self.mode = mode
-        self.nodes = sorted(int(n) for n in nodes)
+        self.nodes = sorted(int(n) for n in (nodes if nodes is not None else (1,)))
         self.rate = float(rate)
         self.seed = int(seed)
         self.fd = fd
@@ -141,9 +154,30 @@ class Emulator:
                 self.seed = sseed
         elif faults is not None:
             fault_list = [f if isinstance(f, Fault) else make_fault(f, self.rate, "fault") for f in faults]
+        if buses is not None:
+            if bus != "default" or interface is not None or channel is not None or bus_kwargs or bitrate:
+                raise UsageError("give bus (or interface/channel/bitrate/bus_kwargs) or buses, not both")
+            if nodes is not None:
+                raise UsageError("with buses, each bus names its nodes (or give nodes_per_bus), not nodes")
+            if not process or mode not in ("realtime", "lockstep"):
+                raise UsageError(
+                    "buses run in one ieha-emu subprocess: pass process=True, mode realtime or lockstep"
+                )
+        elif workers is not None or nodes_per_bus is not None:
+            raise UsageError("workers and nodes_per_bus are for buses=[...]")
+        if workers is not None and workers != "auto" and (
+            isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+        ):
+            raise UsageError(f"workers must be an integer >= 1 or 'auto', got {workers!r}")
+        self.workers = workers
         if interface is not None or channel is not None or bus_kwargs:
             bus = {"interface": interface, "channel": channel}
-        if bus is None:
+        specs: list[BusSpec] | None = None
+        if buses is not None:
+            specs = bus_layout(buses, nodes_per_bus, fd=fd, allow_network=allow_network)
+            spec = specs[0]
+            self.nodes = sorted(n for b in specs for n in b.nodes or [])
+        elif bus is None:
             spec = None
         elif isinstance(bus, BusSpec):
             spec = bus
@@ -157,11 +191,12 @@ class Emulator:
         else:
             raise ValueError(f"bus must be 'default', None, a BusSpec or a dict, got {bus!r}")
         self.spec = spec
-        if process and (mode != "realtime" or spec is None):
-            raise ValueError("process=True is for realtime mode on a bus")
+        self.specs = specs if specs is not None else ([spec] if spec else [])
+        if process and (spec is None or mode not in ("realtime", "lockstep")):
+            raise UsageError("process=True is for realtime or lockstep mode on a bus")
         self.process = process
         self.cfg = RunConfig(
-            buses=[spec] if spec else None,
+            buses=list(self.specs) or None,
             nodes=self.nodes,
             mode=mode,
             rate=self.rate,
@@ -177,19 +212,23 @@ class Emulator:
             profile=profile,
         )
         validate_config(self.cfg)  # everything a run cannot honour fails here, not in start()
-        self._params_arg, self._fw_arg, self._faults_arg = params, firmware_params, faults
+        self._args: list[str] | None = None
+        if process:
+            files = {"--params": params, "--firmware-params": firmware_params, "--faults": faults}
+            self._args = command_line(
+                self.specs, self.nodes, self.cfg, workers=workers if buses is not None else None, files=files
+            )
+        self._prun: ProcessRun | None = None
         self._lock = threading.Lock()
         self._tick_cv = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._proc: subprocess.Popen | None = None
         self._error: BaseException | None = None
         self._inbox: list[can.Message] = []
         self._outbox: deque[can.Message] = deque(maxlen=outbox_limit)
         self.outbox_dropped = 0  # sent frames pushed out of the bounded outbox before received() took them
         self._pred: Callable[[Emulator], bool] | None = None
         self._pred_hit = threading.Event()
-        self._metrics_file: str | None = None
         self._final: dict[str, Any] | None = None
         self._log = log if log is not None else sys.stderr
         self.run: Run | None = None
@@ -200,12 +239,19 @@ class Emulator:
         self.start()
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        try:
+            self.stop()
+        except IEHAError:
+            if exc_type is None:  # else the block's own exception is the one to see
+                raise
 
     def start(self) -> Emulator:
         if self.process:
-            self._start_process()
+            assert self._args is not None
+            prun = ProcessRun(self._args)
+            prun.start()  # returns once every bus is open; BusError / WorkerError before any tick
+            self._prun = prun
             return self
         if self.spec is None:
             from .engine import Engine
@@ -258,18 +304,39 @@ class Emulator:
             self._tick_cv.notify_all()
 
     def stop(self) -> None:
-        """Stop the loop and close the bus (idempotent)."""
+        """Stop the loop and close the bus (idempotent). ``process=True``: stops every worker and keeps the
+        merged summary for :meth:`metrics`; then raises the run's :class:`WorkerError` if it failed by
+        itself (a worker died, a bus stayed lost)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-        if self._proc is not None:
-            self._stop_process()
+        if self._prun is not None:
+            prun, self._prun = self._prun, None
+            self._final, error = prun.stop()
+            if error is not None:
+                raise error
         if self.run is not None:
             if self._final is None:
                 self.run.runner.ended_ns = self.run.runner.ended_ns or time.monotonic_ns()
                 self._final = self.run.summary()
             self.run.finish()
+
+    @property
+    def pid(self) -> int | None:
+        """``process=True``: the process id of ``ieha-emu run`` (its workers are its children)."""
+        return self._prun.pid if self._prun is not None else None
+
+    def check(self) -> None:
+        """Raise the loop's error now if it has one: ``process=True``, the :class:`WorkerError` of a run
+        that ended by itself with a failure (a worker died: the message names its buses); else the loop
+        thread's."""
+        if self._prun is not None:
+            error = self._prun.failure()
+            if error is not None:
+                raise error
+            return
+        self._check()
 
     def _check(self) -> None:
         if self._error is not None:
@@ -475,75 +542,3 @@ class Emulator:
             raise RuntimeError(f"{what} is not available with process=True (the loop is in another process)")
         if self.engine is None:
             raise RuntimeError(f"{what}: the emulator is not started (use 'with Emulator(...)')")
-
-    # ------------------------------------------------------------------ subprocess (realtime)
-    def _start_process(self) -> None:
-        spec = self.spec
-        assert spec is not None
-        fd, self._metrics_file = tempfile.mkstemp(prefix="ieha-emu-", suffix=".json")
-        os.close(fd)
-        args = [
-            sys.executable,
-            "-m",
-            "emulator",
-            "run",
-            "-q",
-            "-i",
-            spec.interface,
-            "-c",
-            str(spec.channel),
-            "-b",
-            str(spec.bitrate),
-            "--nodes",
-            ",".join(map(str, self.nodes)),
-            "--rate",
-            str(self.rate),
-            "--mode",
-            "realtime",
-            "--seed",
-            str(self.seed),
-            "--metrics",
-            self._metrics_file,
-        ]
-        if spec.fd:
-            args += ["--fd", "--data-bitrate", str(spec.data_bitrate)]
-        if self.profile != "classic":
-            args += ["--profile", self.profile]
-        if spec.network_warning:
-            args.append("--allow-network")
-        if spec.kwargs:
-            args += ["--bus-kwargs", *(f"{k}={v}" for k, v in spec.kwargs.items())]
-        if self.cfg.duration_s:
-            args += ["--duration", str(self.cfg.duration_s)]
-        for name, val in (
-            ("--params", self._params_arg),
-            ("--firmware-params", self._fw_arg),
-            ("--faults", self._faults_arg),
-        ):
-            if val is None:
-                continue
-            if not isinstance(val, str | Path):
-                raise ValueError(f"process=True needs {name} as a file path")
-            args += [name, str(val)]
-        self._proc = subprocess.Popen(
-            args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
-        )
-
-    def _stop_process(self) -> None:
-        p = self._proc
-        assert p is not None
-        if p.poll() is None:
-            p.terminate()
-        try:
-            _, err = p.communicate(timeout=5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            _, err = p.communicate()
-        self._proc = None
-        try:
-            self._final = json.loads(Path(self._metrics_file or "").read_text())
-        except (OSError, ValueError):
-            self._final = {"error": (err or "").strip().splitlines()[-1:] or ["no metrics written"]}
-        finally:
-            if self._metrics_file:
-                Path(self._metrics_file).unlink(missing_ok=True)

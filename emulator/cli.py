@@ -206,6 +206,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         except BusError as e:
             print(f"ieha-emu: error: {e}", file=log)
             return EXIT_RUNTIME
+        if not args.quiet:
+            from .workers import READY_MARK
+
+            print(f"ieha-emu: 1 process{READY_MARK}buses open, ticking", file=log, flush=True)
         try:
             run.runner.run()
         except BusLost as e:

@@ -27,13 +27,20 @@ import time
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
+from dbc.errors import IEHAError
+
 from .app import Run, RunConfig
 
 START_MARGIN_NS = 200_000_000  # from "all ready" to slot 0: every worker is waiting on its pipe by then
 READY_TIMEOUT_S = 120.0  # building engines (numba caches cold) and opening buses
 
 
-class WorkerError(RuntimeError):
+#: in the line a run prints (not with -q) once every bus is open, before its first tick: the Python API's
+#: ``process=True`` waits for it (one process: "1 process ready; …", workers: "N workers ready; slot 0 at …")
+READY_MARK = " ready; "
+
+
+class WorkerError(IEHAError, RuntimeError):
     """A worker failed; ``code`` is the exit code of the whole run (2: a bus did not open)."""
 
     def __init__(self, message: str, code: int) -> None:
@@ -217,7 +224,7 @@ def run_workers(
                 c.send(("start", start_ns))
         if not quiet:
             print(
-                f"ieha-emu: {len(procs)} workers ready; slot 0 at CLOCK_MONOTONIC {start_ns / 1e9:.6f} s",
+                f"ieha-emu: {len(procs)} workers{READY_MARK}slot 0 at CLOCK_MONOTONIC {start_ns / 1e9:.6f} s",
                 file=log,
                 flush=True,
             )
