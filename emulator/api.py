@@ -165,8 +165,10 @@ class Emulator:
                 )
         elif workers is not None or nodes_per_bus is not None:
             raise UsageError("workers and nodes_per_bus are for buses=[...]")
-        if workers is not None and workers != "auto" and (
-            isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+        if (
+            workers is not None
+            and workers != "auto"
+            and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1)
         ):
             raise UsageError(f"workers must be an integer >= 1 or 'auto', got {workers!r}")
         self.workers = workers

@@ -3,7 +3,8 @@
 Bus options follow python-can's own tools (``python -m can.logger``): ``-i -c -b --fd --data-bitrate
 --bus-kwargs``; python-can's config file and ``CAN_*`` environment apply when ``-i`` is not given. Every
 bad argument or file ends the process with one line on stderr and exit code 2; a bus that cannot be opened
-or that stays lost exits 1; a clean run exits 0.
+or that stays lost exits 1; a clean run exits 0. Errors are the family of :mod:`dbc.errors`, caught once in
+:func:`main`: what the options say (argparse, :func:`_options`) is a ``UsageError``, exit 2.
 """
 
 from __future__ import annotations
@@ -14,14 +15,10 @@ import sys
 from collections.abc import Sequence
 
 from dbc import cli_types
+from dbc.errors import BusError, IEHAError, UsageError, one_line
 
 EXIT_USAGE = 2
 EXIT_RUNTIME = 1
-
-
-class UsageError(Exception):
-    """Bad argument or file: one line, exit 2."""
-
 
 _Parser = cli_types.OneLineParser
 
@@ -158,36 +155,60 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse, run, and turn the exception family into one line and its exit code (the only mapping)."""
+    from .workers import WorkerError
+
     args = build_parser().parse_args(argv)
+    who = "ieha-emu" if args.command == "run" else f"ieha-emu {args.command}"
     try:
         if args.command == "run":
             return cmd_run(args)
         from .demo import run_demo
 
         return run_demo(args)
-    except UsageError as e:
-        print(f"ieha-emu: error: {e}", file=sys.stderr)
+    except UsageError as e:  # bad input: an option, a file, a bus that cannot be chosen
+        print(f"{who}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except WorkerError as e:  # its code: 2 when a worker's bus did not open, else 1
+        print(f"{who}: error: {e}", file=sys.stderr, flush=True)
+        return e.code
+    except IEHAError as e:  # a bus that does not open or stays lost once running (BusError), a demo step
+        print(f"{who}: error: {e}", file=sys.stderr, flush=True)
+        return EXIT_RUNTIME
     except KeyboardInterrupt:
         return 130
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def _options(build, args: argparse.Namespace):
+    """``build(args)``: everything the options decide, before any bus is opened; what fails here is the
+    user's input (a ValueError of the configuration, a file, a bus that cannot be chosen): a UsageError."""
+    try:
+        return build(args)
+    except (ValueError, OSError, BusError) as e:
+        raise UsageError(one_line(e)) from None
+
+
+def _outputs(args: argparse.Namespace) -> None:
+    if args.metrics:
+        cli_types.check_output(args.metrics, (".json",), "--metrics")
+    if args.csv:
+        cli_types.check_output(args.csv, (".csv",), "--csv")
+
+
+def _build_run(args: argparse.Namespace):
     from .app import build_run
-    from .buses import BusError
+
+    _outputs(args)
+    return build_run(args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
     from .runner import BusLost
 
     if args.workers not in (None, 1):
         return cmd_run_workers(args)
 
-    try:
-        if args.metrics:
-            cli_types.check_output(args.metrics, (".json",), "--metrics")
-        if args.csv:
-            cli_types.check_output(args.csv, (".csv",), "--csv")
-        run = build_run(args)
-    except (ValueError, OSError, BusError) as e:
-        raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    run = _options(_build_run, args)
     log = sys.stderr
     for line in run.network_warnings():
         print(line, file=log, flush=True)
@@ -201,18 +222,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
-        try:
-            run.start()
-        except BusError as e:
-            print(f"ieha-emu: error: {e}", file=log)
-            return EXIT_RUNTIME
+        run.start()  # a bus that does not open: BusError, exit 1 (main)
         if not args.quiet:
             from .workers import READY_MARK
 
             print(f"ieha-emu: 1 process{READY_MARK}buses open, ticking", file=log, flush=True)
         try:
             run.runner.run()
-        except BusLost as e:
+        except BusLost as e:  # the run ends, its summary is still reported
             print(f"ieha-emu: error: {e}", file=log)
             code = EXIT_RUNTIME
     finally:
@@ -257,27 +274,17 @@ def _report(args: argparse.Namespace, summary: dict, code: int, log) -> int:
 def cmd_run_workers(args: argparse.Namespace) -> int:
     """``--workers``: the buses in several processes (:mod:`emulator.workers`)."""
     from .app import config_from_args
-    from .buses import BusError
-    from .workers import WorkerError, resolve_workers, run_workers
+    from .workers import resolve_workers, run_workers
 
-    try:
-        cfg = config_from_args(args)
-        n = resolve_workers(args.workers, len(cfg.buses or []))
-    except (ValueError, OSError, BusError) as e:
-        raise UsageError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    cfg = _options(config_from_args, args)
+    n = resolve_workers(args.workers, len(cfg.buses or []))
     if n == 1:
         args.workers = None
         return cmd_run(args)
     log = sys.stderr
     if not args.quiet:
         print(f"ieha-emu: {len(cfg.buses or [])} buses in {n} worker processes", file=log, flush=True)
-    try:
-        code, summary = run_workers(cfg, n, quiet=args.quiet, csv=args.csv, log=log)
-    except WorkerError as e:
-        print(f"ieha-emu: error: {e}", file=log, flush=True)
-        return e.code
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    code, summary = run_workers(cfg, n, quiet=args.quiet, csv=args.csv, log=log)  # WorkerError: main
     return _report(args, summary, code, log)
 
 

@@ -32,6 +32,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dbc.errors import IEHAError, UsageError, one_line
+
 from .buses import BusError, resolve_args
 
 EXIT_RUNTIME = 1  # an error, or a representative run that missed the expectations
@@ -58,7 +60,7 @@ MAX_SKIPPED_SHARE = 0.20  # emulator slots skipped over the whole run (overruns 
 MAX_CONTROLLER_SHARE = 0.10  # controller ticks skipped, or feedback frames missed, during a trajectory
 
 
-class DemoError(RuntimeError):
+class DemoError(IEHAError, RuntimeError):
     """One line for the user."""
 
 
@@ -99,16 +101,13 @@ def _json(p: subprocess.CompletedProcess, what: str) -> dict[str, Any]:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    """The demo; errors are the family's, reported by ``ieha-emu``'s main (a bus option: exit 2; a step
+    that fails, :class:`DemoError` or a :class:`BusError` once running: exit 1)."""
     try:
         spec = resolve_args(args)
     except BusError as e:  # a bus option that cannot be used: a usage error, before anything runs
-        print(f"ieha-emu demo: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        return _demo(args, spec)
-    except (DemoError, BusError) as e:
-        print(f"ieha-emu demo: error: {e}", file=sys.stderr)
-        return EXIT_RUNTIME
+        raise UsageError(one_line(e)) from None
+    return _demo(args, spec)
 
 
 def _demo(args: argparse.Namespace, spec: Any) -> int:

@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from dbc.errors import UsageError
+
 TX_FAULTS = {
     "drop_feedback": {"probability": 1.0},
     "delay_feedback": {"probability": 1.0, "delay_ticks": None, "delay_us": None},
@@ -109,8 +111,8 @@ def check_force(newtons: Any, where: str) -> float:
                 "an external force beyond 17x what 250 bar on the piston holds")
 
 
-class FaultError(ValueError):
-    """A scenario that cannot be used; one line naming the file, the entry and the field."""
+class FaultError(UsageError):
+    """A scenario that cannot be used; one line naming the file, the entry and the field (a ValueError)."""
 
 
 @dataclass

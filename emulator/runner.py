@@ -104,8 +104,8 @@ def _is_bad_input(e: BaseException) -> bool:
     return seen > 1
 
 
-class BusLost(RuntimeError):
-    """A bus that stayed unusable for longer than the configured time; one-line message."""
+class BusLost(BusError):
+    """A bus that stayed unusable for longer than the configured time; one-line message (a RuntimeError)."""
 
 
 @dataclass

@@ -27,7 +27,7 @@ import time
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from dbc.errors import IEHAError
+from dbc.errors import IEHAError, UsageError
 
 from .app import Run, RunConfig
 
@@ -60,7 +60,7 @@ def resolve_workers(value: int | str | None, n_buses: int) -> int:
         return max(1, min(n_buses, cpus))
     n = int(value)
     if n < 1:
-        raise ValueError(f"--workers must be >= 1 or auto, got {value!r}")
+        raise UsageError(f"--workers must be >= 1 or auto, got {value!r}")
     return min(n, n_buses)
 
 
@@ -202,7 +202,7 @@ def run_workers(
     for b in buses:  # the one-process Run checks this too; here before any worker starts
         nodes = set(b.nodes or cfg.nodes)
         if seen & nodes:
-            raise ValueError(f"node {min(seen & nodes)} is on two buses")
+            raise UsageError(f"node {min(seen & nodes)} is on two buses")
         seen |= nodes
     ctx = mp.get_context("spawn")
     subs = [_sub_config(cfg, g) for g in groups(len(buses), n_workers)]

@@ -26,7 +26,10 @@ __all__ = ["IEHAParams", "ParamError"]
 
 
 class ParamError(ValueError):
-    """A parameter is missing, unknown, non-numeric or out of range; the message names it and the file."""
+    """A parameter is missing, unknown, non-numeric or out of range; the message names it and the file.
+
+    A plain ``ValueError``: firmware_model imports nothing of the project, so not the exception family of
+    ``dbc.errors``; the tools that load parameters turn it into a ``UsageError`` naming the option."""
 
 
 def _p(

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from dbc import cli_types
+from dbc.errors import BusError, IEHAError, UsageError
 
 from . import buses, cli_checks
 from .identify import command as identify_command
@@ -24,13 +25,11 @@ from .replay import FILTER_EXAMPLE
 from .study import cli as study_cli  # ieha-ctl study: its parser and command are in host_tools/study/cli.py
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+EXIT_BUS = EXIT_USAGE  # a bus that cannot be chosen or opened: for the robot side, part of its input
+# UsageError (bad argument or input file: one line, exit 2) is the family's (dbc.errors), importable here.
 
 
-class UsageError(Exception):
-    """Bad argument or input file: one line, exit 2."""
-
-
-class CheckFailed(Exception):
+class CheckFailed(IEHAError):
     """A check the user asked for did not pass: one line, exit 1."""
 
 
@@ -276,13 +275,11 @@ def info(args: argparse.Namespace, line: str) -> None:
 
 
 def _open_bus(args: argparse.Namespace, rcvbuf: int | None = None):
-    try:
-        spec = buses.resolve(args)
-        if spec.network_warning:  # the first line of output, even with -q
-            print(f"ieha-ctl {args.command}: {spec.network_warning}", file=sys.stderr, flush=True)
-        bus = buses.open_bus(spec, rcvbuf=rcvbuf)
-    except buses.BusError as e:
-        raise UsageError(str(e)) from None
+    """The bus of the options, opened (a BusError: one line, exit 2 from main)."""
+    spec = buses.resolve(args)
+    if spec.network_warning:  # the first line of output, even with -q
+        print(f"ieha-ctl {args.command}: {spec.network_warning}", file=sys.stderr, flush=True)
+    bus = buses.open_bus(spec, rcvbuf=rcvbuf)
     info(args, f"bus: {spec.describe()} ({spec.reason})")
     return spec, bus
 
@@ -392,26 +389,23 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from . import record
-    from .traces import TraceError, TraceHeader
+    from .traces import TraceHeader
 
     spec, bus = _open_bus(args, rcvbuf=record.RCVBUF)
     try:
         header = TraceHeader.new(spec.as_dict(), spec.fd)
-        with _Stop() as stop:
-            try:
-                result = record.record(
-                    bus,
-                    args.output,
-                    header,
-                    duration=args.duration,
-                    max_frames=args.max_frames,
-                    stop=stop,
-                    idle_timeout=args.idle_timeout,
-                    progress=bool(args.progress),
-                    on_start=lambda: info(args, f"recording to {args.output} (Ctrl-C to stop)"),
-                )
-            except TraceError as e:
-                raise UsageError(str(e)) from None
+        with _Stop() as stop:  # a file that cannot be written: TraceError, a UsageError (exit 2)
+            result = record.record(
+                bus,
+                args.output,
+                header,
+                duration=args.duration,
+                max_frames=args.max_frames,
+                stop=stop,
+                idle_timeout=args.idle_timeout,
+                progress=bool(args.progress),
+                on_start=lambda: info(args, f"recording to {args.output} (Ctrl-C to stop)"),
+            )
     finally:
         bus.shutdown()
     emit(args, result, record.format_result(result))
@@ -419,12 +413,9 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def _load_trace(path: str):
-    from .traces import TraceError, load
+    from .traces import load
 
-    try:
-        trace = load(path)
-    except TraceError as e:
-        raise UsageError(str(e)) from None
+    trace = load(path)  # TraceError: a UsageError, one line naming the file
     for w in trace.warnings:  # a killed recording: readable up to its last flush, and said so
         print(w, file=sys.stderr)
     return trace
@@ -434,10 +425,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from . import replay
 
     trace = _load_trace(args.file)
-    try:
-        ids = replay.parse_filter(args.filter) if args.filter else None
-    except replay.FilterError as e:
-        raise UsageError(str(e)) from None
+    ids = replay.parse_filter(args.filter) if args.filter else None  # FilterError: a UsageError
     frames = replay.select(trace.frames, ids, args.only_commands)
     if not frames:
         raise UsageError(f"{args.file}: the filter selects no frames")
@@ -465,18 +453,15 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     trace = _load_trace(args.file)
     tols = cli_checks.tolerances(args.tol)  # checked up front by main(): cannot fail here
-    try:
-        result = verify.verify(
-            trace,
-            params=args.params,
-            firmware_params=args.firmware_params,
-            seed=args.seed,
-            tolerances=tols,
-            out=args.out,
-            progress=_progress_default() if args.progress is None else args.progress,
-        )
-    except verify.VerifyInputError as e:
-        raise UsageError(str(e)) from None
+    result = verify.verify(  # a trace that cannot be verified: VerifyInputError, a UsageError
+        trace,
+        params=args.params,
+        firmware_params=args.firmware_params,
+        seed=args.seed,
+        tolerances=tols,
+        out=args.out,
+        progress=_progress_default() if args.progress is None else args.progress,
+    )
     emit(args, result, verify.format_result(result))
     return EXIT_OK if result["match"] else EXIT_FAIL
 
@@ -517,18 +502,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
         cli_checks.plot_window(args.start, sorted(trace.frames, key=lambda m: m.timestamp))
     except ValueError as e:
         raise UsageError(str(e)) from None
-    try:
-        result = plot.plot_trace(
-            trace,
-            args.output,
-            node=args.node,
-            signals=args.signals,
-            start=args.start,
-            end=args.end,
-            references=args.reference,
-        )
-    except plot.PlotError as e:
-        raise UsageError(str(e)) from None
+    result = plot.plot_trace(  # PlotError: a UsageError
+        trace,
+        args.output,
+        node=args.node,
+        signals=args.signals,
+        start=args.start,
+        end=args.end,
+        references=args.reference,
+    )
     emit(args, result, f"plot: {result['output']} (node {result['node']}, {', '.join(result['signals'])})")
     return EXIT_OK
 
@@ -550,6 +532,7 @@ COMMANDS["study"] = study_cli.cmd_study
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse, check, run; the exception family (dbc.errors) becomes one line and its exit code here only."""
     args = build_parser().parse_args(argv)
     try:
         try:
@@ -557,11 +540,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as e:
             raise UsageError(str(e).splitlines()[0]) from None
         return COMMANDS[args.command](args)
-    except UsageError as e:
+    except UsageError as e:  # bad input: an option, a trace, a filter, a study file (TraceError, ...)
         print(f"ieha-ctl {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except BusError as e:  # a bus that cannot be chosen or opened
+        print(f"ieha-ctl {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_BUS
     except CheckFailed as e:
         print(f"ieha-ctl {args.command}: FAILED: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    except IEHAError as e:  # any other failure the project raises on purpose
+        print(f"ieha-ctl {args.command}: error: {e}", file=sys.stderr)
         return EXIT_FAIL
     except KeyboardInterrupt:
         return 130

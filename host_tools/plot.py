@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from dbc.errors import UsageError
+
 from . import protocol
 from .response import step_metrics
 from .traces import Trace
@@ -54,8 +56,8 @@ LABELS = {
 }
 
 
-class PlotError(ValueError):
-    pass
+class PlotError(UsageError):
+    """A plot that cannot be drawn from this trace or these options: one line, exit 2."""
 
 
 def series(

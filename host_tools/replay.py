@@ -20,12 +20,14 @@ from typing import Any
 import can
 import numpy as np
 
+from dbc.errors import UsageError
+
 from . import protocol
 from .jitter import stats
 
 
-class FilterError(ValueError):
-    pass
+class FilterError(UsageError):
+    """A ``--filter`` that selects nothing or names no ID: one line, exit 2."""
 
 
 _CMD = protocol.FUNCTION_BASE["Command"]

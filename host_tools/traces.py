@@ -35,6 +35,8 @@ from typing import Any
 import can
 import numpy as np
 
+from dbc.errors import UsageError
+
 HEADER_TAG = "// ieha-header "
 META_SUFFIX = ".meta.json"
 TEXT_FORMATS = {".asc", ".log", ".csv", ".trc", ".txt"}
@@ -43,7 +45,7 @@ ANNOUNCE_POLL_S = 0.5  # how often a recorder looks for emulators announced on i
 FILE_BUFFER = 1 << 20  # larger than any checkpoint's worth of frames at 1 Mbit/s (~6 KiB)
 
 
-class TraceError(ValueError):
+class TraceError(UsageError):
     """A missing, truncated, foreign or unreadable trace file; the message is one line."""
 
 

@@ -26,8 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.errors import UsageError
 
-class TrajectoryError(ValueError):
+
+class TrajectoryError(UsageError):
     """A trajectory spec or file that cannot be used; the message is one line for the user."""
 
 

@@ -27,6 +27,8 @@ from typing import Any
 
 import can
 
+from dbc.errors import UsageError
+
 from . import protocol
 from .traces import Trace, TraceHeader, write_frames
 
@@ -34,7 +36,7 @@ DEVICE_FUNCTIONS = ("Feedback", "Diagnostics", "Heartbeat", "Emergency", "ParamR
 E2E_FIELDS = ("CRC",)
 
 
-class VerifyInputError(ValueError):
+class VerifyInputError(UsageError):
     """The trace cannot be verified at all (no SYNC, no commands, bad params): exit 2."""
 
 

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from dbc.errors import UsageError
+
 from .. import protocol
 from ..traces import Trace
 
@@ -45,7 +47,7 @@ NO_QUANT = {"p_res": 0.0, "enc_res": 1e-12}
 FD_STEP = 1e-3  # forward-difference step in θ (0.1 %)
 
 
-class IdentifyInputError(ValueError):
+class IdentifyInputError(UsageError):
     """The trace or the options cannot be used for a fit: exit 2."""
 
 

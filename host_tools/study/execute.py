@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from dbc.errors import IEHAError
+
 from . import sim
 from .spec import Study, from_dict, load
 
@@ -41,7 +43,7 @@ PARQUET = "results.parquet"
 COLUMNS = ("run_id", "status", "error", *sim.METRICS, "run_time_s")
 
 
-class ClusterError(RuntimeError):
+class ClusterError(IEHAError, RuntimeError):
     """No Dask cluster to run on (a scheduler that does not answer, a local cluster that will not start)."""
 
 

@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from dbc.errors import IEHAError
+
 #: Device states / fault codes by number (the DBC value tables, as ``host_tools.track`` names them).
 from ..track import FAULT_NAMES, STATE_NAMES
 
@@ -57,7 +59,7 @@ METRICS = (
 _WORKER: dict[str, Any] = {"runs": 0, "codecs": set(), "warm_s": None}
 
 
-class RunError(RuntimeError):
+class RunError(IEHAError, RuntimeError):
     """A run that could not be done as specified (the device never enabled, a controller raised)."""
 
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dbc.errors import UsageError
+
 from ..controller import Gains
 from .axes import PID_GAINS, TIMING, Axis, apply_point, resolve_key
 
@@ -33,7 +35,7 @@ TOP_KEYS = {
 DESIGNS = ("grid", "lhs")
 
 
-class StudyError(ValueError):
+class StudyError(UsageError):
     """A study file that cannot be run; one line naming the file and the key."""
 
 
