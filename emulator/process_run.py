@@ -23,6 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from dbc import bus as _shared
 from dbc.errors import BusError, UsageError
 
 from .buses import BusSpec, parse_bus_spec, resolve
@@ -33,7 +34,7 @@ STOP_TIMEOUT_S = 30.0  # SIGTERM to exit: every worker stops its loop and sends 
 
 
 def _label(i: int, entry: Any) -> str:
-    if isinstance(entry, BusSpec):
+    if isinstance(entry, _shared.BusSpec):
         return f"buses[{i}] ({entry.describe()})"
     if isinstance(entry, dict):
         return f"buses[{i}] ({', '.join(f'{k}={v}' for k, v in entry.items())})"
@@ -54,7 +55,7 @@ def bus_layout(
     :class:`emulator.buses.BusSpec`. ``nodes_per_bus=k`` gives a bus that names no nodes the next k IDs in
     order (bus i: i·k+1 … i·k+k); every node is on one bus only.
     """
-    if isinstance(buses, str | dict | BusSpec) or not buses:
+    if isinstance(buses, str | dict | _shared.BusSpec) or not buses:
         raise UsageError("buses must be a non-empty list of bus specs (--bus text, dict or BusSpec)")
     if nodes_per_bus is not None and (
         isinstance(nodes_per_bus, bool) or not isinstance(nodes_per_bus, int) or nodes_per_bus < 1
@@ -91,6 +92,8 @@ def bus_layout(
 def _one_bus(entry: Any, *, fd: bool, allow_network: bool) -> BusSpec:
     if isinstance(entry, BusSpec):
         return replace(entry, nodes=sorted(entry.nodes) if entry.nodes is not None else None)
+    if isinstance(entry, _shared.BusSpec):  # dbc.bus's, without nodes: nodes_per_bus gives them
+        return BusSpec(**vars(entry))
     if isinstance(entry, str):
         d = parse_bus_spec(entry)
     elif isinstance(entry, dict):

@@ -113,6 +113,15 @@ def test_layout_from_dicts_specs_and_nodes_per_bus_is_the_clis_bus_syntax():
     extra = parse_bus_spec(args[args.index("--bus") + 1])  # what ieha-emu run will read back
     assert extra["channel"] == g1 and extra["nodes"] == [3, 4] and extra["kwargs"] == {"port": p1}
 
+    # dbc.bus's BusSpec (no nodes of its own) and emulator.buses' with nodes
+    from dbc.bus import resolve as resolve_shared
+    from emulator.buses import resolve
+
+    shared = resolve_shared("udp_multicast", g0, kwargs={"port": p0})
+    own = resolve("udp_multicast", g1, kwargs={"port": p1}, nodes=[9])
+    emu = Emulator(buses=[shared, own], nodes_per_bus=3, process=True)
+    assert [s.nodes for s in emu.specs] == [[1, 2, 3], [9]] and "--workers" not in emu._args
+
 
 def _second(change):
     """Options whose second bus is ``change(text of a good second bus on node 2)``."""
