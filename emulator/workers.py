@@ -27,13 +27,20 @@ import time
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
+from dbc.errors import IEHAError, UsageError
+
 from .app import Run, RunConfig
 
 START_MARGIN_NS = 200_000_000  # from "all ready" to slot 0: every worker is waiting on its pipe by then
 READY_TIMEOUT_S = 120.0  # building engines (numba caches cold) and opening buses
 
 
-class WorkerError(RuntimeError):
+#: in the line a run prints (not with -q) once every bus is open, before its first tick: the Python API's
+#: ``process=True`` waits for it (one process: "1 process ready; …", workers: "N workers ready; slot 0 at …")
+READY_MARK = " ready; "
+
+
+class WorkerError(IEHAError, RuntimeError):
     """A worker failed; ``code`` is the exit code of the whole run (2: a bus did not open)."""
 
     def __init__(self, message: str, code: int) -> None:
@@ -53,7 +60,7 @@ def resolve_workers(value: int | str | None, n_buses: int) -> int:
         return max(1, min(n_buses, cpus))
     n = int(value)
     if n < 1:
-        raise ValueError(f"--workers must be >= 1 or auto, got {value!r}")
+        raise UsageError(f"--workers must be >= 1 or auto, got {value!r}")
     return min(n, n_buses)
 
 
@@ -195,7 +202,7 @@ def run_workers(
     for b in buses:  # the one-process Run checks this too; here before any worker starts
         nodes = set(b.nodes or cfg.nodes)
         if seen & nodes:
-            raise ValueError(f"node {min(seen & nodes)} is on two buses")
+            raise UsageError(f"node {min(seen & nodes)} is on two buses")
         seen |= nodes
     ctx = mp.get_context("spawn")
     subs = [_sub_config(cfg, g) for g in groups(len(buses), n_workers)]
@@ -217,7 +224,7 @@ def run_workers(
                 c.send(("start", start_ns))
         if not quiet:
             print(
-                f"ieha-emu: {len(procs)} workers ready; slot 0 at CLOCK_MONOTONIC {start_ns / 1e9:.6f} s",
+                f"ieha-emu: {len(procs)} workers{READY_MARK}slot 0 at CLOCK_MONOTONIC {start_ns / 1e9:.6f} s",
                 file=log,
                 flush=True,
             )

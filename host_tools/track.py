@@ -34,6 +34,8 @@ from typing import Any
 import can
 import numpy as np
 
+from dbc.errors import IEHAError
+
 from .client import BOOT, ENABLED, FAULT, MODE_DISABLED, MODE_SPOOL, IEHAClient, NodeView
 from .controller import Gains, PositionController
 from .jitter import stats
@@ -62,7 +64,7 @@ LOST_TIMEOUT = 5.0  # no feedback at all during the run -> "lost during the run"
 SYNC_FEEDBACK_TIMEOUT = 2.0  # --sync: feedback k not there after this -> counted missed (a lost SYNC)
 
 
-class TrackError(RuntimeError):
+class TrackError(IEHAError, RuntimeError):
     """The run could not be done as asked (no answer, device fault); one line, exit code 1."""
 
     def __init__(self, message: str, result: dict[str, Any] | None = None):

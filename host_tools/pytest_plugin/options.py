@@ -16,6 +16,8 @@ from typing import Any
 
 import pytest
 
+from dbc.errors import UsageError
+
 __all__ = ["MODES", "OPTION_NAMES", "TRACE_POLICIES", "IEHAOptions", "OptionError", "resolve_options",
            "with_options"]
 
@@ -39,7 +41,7 @@ CLI = ("mode", "interface", "nodes", "seed", "trace")
 PATH_KEYS = ("params", "firmware_params", "faults")
 
 
-class OptionError(ValueError):
+class OptionError(UsageError):
     """An ieha marker / ini / command-line value that cannot be used; one line naming where it came from."""
 
 

@@ -244,3 +244,12 @@ def test_cycle_times_exposed(classic, fd):
     assert classic.cycle_ms("Feedback") == 1 and classic.cycle_ms("Diagnostics") == 10
     assert classic.cycle_ms("Heartbeat") == 100 and classic.cycle_ms("Emergency") == 0
     assert fd.cycle_ms("Feedback") == 1
+
+
+def test_package_exports_the_codec_names() -> None:
+    """``dbc``'s lazy exports are exactly ``dbc.codec.__all__`` and the same objects."""
+    import dbc
+    import dbc.codec
+
+    assert dbc.__all__ == dbc.codec.__all__
+    assert all(getattr(dbc, name) is getattr(dbc.codec, name) for name in dbc.__all__)
