@@ -26,7 +26,7 @@ from typing import Any
 import pytest
 
 from .capture import TraceCapture
-from .fixtures import RUN, IEHARun, ieha_bus, ieha_client, ieha_emulator, ieha_options, ieha_trace
+from .fixtures import RUN, IEHARun, ieha_bus, ieha_client, ieha_emulator, ieha_options, ieha_robot, ieha_trace
 
 # the fixtures are found on the registered plugin, this module: the private ones too
 from .fixtures import _ieha_run, _ieha_spec  # noqa: F401  # isort: skip
@@ -35,7 +35,7 @@ from .options import INI, MODES, TRACE_POLICIES, IEHAOptions, OptionError, resol
 from .plot import write_plot
 
 __all__ = ["IEHAClient", "IEHAOptions", "OptionError", "TraceCapture", "bus_spec", "ieha_bus", "ieha_client",
-           "ieha_emulator", "ieha_options", "ieha_trace", "isolated_channel", "resolve_options",
+           "ieha_emulator", "ieha_options", "ieha_robot", "ieha_trace", "isolated_channel", "resolve_options",
            "with_options", "worker_id", "write_plot"]
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import re
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -124,6 +124,46 @@ def ieha_emulator(_ieha_run: IEHARun, _ieha_spec: BusSpec, ieha_trace: TraceCapt
                 and t.is_alive()]
         if left:
             raise RuntimeError(f"IEHA emulator thread(s) still running after stop: {[t.name for t in left]}")
+
+
+@pytest.fixture
+def ieha_robot(_ieha_run: IEHARun):
+    """A robot layout: ``buses`` buses, each on its own isolated ``udp_multicast`` group and port, each
+    hosting ``len(nodes)`` joints (bus i: nodes i·k+1 … i·k+k), served by ``workers`` processes — the
+    ``ieha-emu run --bus … --workers`` layout, started through :class:`emulator.api.Emulator` with
+    ``buses=``. Yields ``(emulator, [BusSpec per bus])``; ``emulator.metrics()`` after the test's
+    ``stop()`` (or at teardown) is the merged summary. Realtime or lockstep only (one process per group of
+    buses cannot share a ``virtual`` bus with the test); no trace capture (one trace per bus is the
+    test's to record)."""
+    from emulator.api import Emulator
+
+    o = _ieha_run.options
+    if o.mode not in ("realtime", "lockstep"):
+        pytest.fail(f"ieha_robot: mode must be realtime or lockstep, got {o.mode!r}", pytrace=False)
+    if o.bus != "udp_multicast" or o.channel is not None:
+        pytest.fail("ieha_robot: bus must be udp_multicast with isolated channels (no channel=)",
+                    pytrace=False)
+    k = len(o.nodes)
+    specs = []
+    for i in range(o.buses):
+        nodes = [i * k + j + 1 for j in range(k)]
+        try:
+            specs.append(bus_spec(replace(o, nodes=tuple(nodes))))
+        except OptionError as e:
+            pytest.fail(str(e), pytrace=False)
+    texts = [f"interface=udp_multicast,channel={s.channel},port={s.kwargs['port']},"
+             f"nodes={';'.join(str(n) for n in s.nodes)}" for s in specs]
+    given = (("params", o.params), ("firmware_params", o.firmware_params), ("faults", o.faults))
+    paths = {key: (str(v) if isinstance(v, Path) else v) for key, v in given}
+    emu = Emulator(buses=texts, workers=o.workers, process=True, mode=o.mode, seed=o.seed, rate=o.rate,
+                   fd=o.fd, **paths, **dict(o.emulator))
+    try:
+        emu.start()
+        _ieha_run.emulator = emu
+        yield emu, specs
+    finally:
+        emu.stop()
+        _ieha_run.emulator = None
 
 
 @pytest.fixture

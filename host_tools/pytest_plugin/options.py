@@ -36,6 +36,8 @@ INI: dict[str, tuple[str, str]] = {  # name -> (type, help)
     "ieha_faults": ("string", "fault scenario TOML, relative to the ini file"),
     "ieha_trace": ("string", "keep the CAN trace: failed (default), always or never (no listener at all)"),
     "ieha_plot": ("bool", "write a PNG plot of the trace for a failing test (default true)"),
+    "ieha_buses": ("string", "buses of the ieha_robot fixture, each on its own isolated channel (default 1)"),
+    "ieha_workers": ("string", "processes of the ieha_robot fixture: N or auto (default: one process)"),
 }
 CLI = ("mode", "interface", "nodes", "seed", "trace")
 PATH_KEYS = ("params", "firmware_params", "faults")
@@ -72,6 +74,8 @@ class IEHAOptions:
     trace: str = "failed"
     plot: bool = True
     emulator: Mapping[str, Any] = field(default_factory=dict)
+    buses: int = 1
+    workers: Any = None
 
 
 OPTION_NAMES = tuple(f.name for f in fields(IEHAOptions))
@@ -120,6 +124,24 @@ def _check(key: str, value: Any, where: str, base: Path | None) -> Any:
                 raise OptionError(f"{where}: {key} must be true or false, got {value!r}")
             return value.lower() in ("1", "true", "yes", "on")
         return bool(value)
+    if key == "buses":
+        try:
+            n = int(value)
+        except (TypeError, ValueError):
+            n = 0
+        if isinstance(value, bool) or n < 1 or n > 16 or (isinstance(value, float) and value != n):
+            raise OptionError(f"{where}: buses must be an integer 1..16, got {value!r}")
+        return n
+    if key == "workers":
+        if value is None or value == "auto":
+            return value
+        try:
+            n = int(value)
+        except (TypeError, ValueError):
+            n = 0
+        if isinstance(value, bool) or n < 1:
+            raise OptionError(f"{where}: workers must be an integer >= 1 or auto, got {value!r}")
+        return n
     if key == "trace":
         if value not in TRACE_POLICIES:
             raise OptionError(f"{where}: trace must be one of {', '.join(TRACE_POLICIES)}, got {value!r}")
