@@ -6,7 +6,7 @@ asserts bit-equal states; benchmarks/model_step.py times both in one run. Do not
 ``git show bc97102:firmware_model/...`` if ever needed). Parameter indices are frozen here too (LP_*).
 """
 
-# ruff: noqa: E501, E741
+# ruff: noqa: E501
 
 from __future__ import annotations
 

@@ -56,7 +56,7 @@ def _inputs(n: int, p: IEHAParams, seed: int) -> list[tuple[np.ndarray, ...]]:
             if rng.random() < 0.03:
                 mode[a] = rng.integers(0, 3)
                 if mode[a] == 2:
-                    sp[a] = rng.choice([rng.uniform(-0.5, 0.5), rng.uniform(-6.0, 6.0)])  # A, beyond i_max too
+                    sp[a] = rng.choice([rng.uniform(-0.5, 0.5), rng.uniform(-6.0, 6.0)])  # A, > i_max too
                 else:
                     sp[a] = rng.choice([rng.uniform(-1.2, 1.2) * p.E_max, rng.uniform(-3, 3) * p.X_lim, 0.0])
             if rng.random() < 0.02:
@@ -85,7 +85,9 @@ def _run_side_by_side(params: list[IEHAParams], seed: int, record_every: int) ->
         record = k % record_every == 0
         rec_new = pl.step(mode, sp, fx, record=record)
         rec_ref = np.zeros((pl.n_sub, pl.n, R.NR)) if record else np.zeros((1, 1, R.NR))
-        R.step_kernel(pl._par, pl._lti, st, rp, mode, sp, fx, leak, supf, stuck, pl.n_sub, pl.dt, rec_ref, record)
+        R.step_kernel(
+            pl._par, pl._lti, st, rp, mode, sp, fx, leak, supf, stuck, pl.n_sub, pl.dt, rec_ref, record
+        )  # fmt: skip
         diff = np.flatnonzero((_bits(pl._st) != _bits(st)).any(axis=0))
         assert diff.size == 0, f"tick {k}: state columns {diff.tolist()} differ from bc97102's kernel"
         assert np.array_equal(_bits(pl._rp), _bits(rp)), f"tick {k}: piston radii differ"
@@ -106,7 +108,8 @@ def test_kernel_matches_bc97102_bit_for_bit_on_varied_inputs(seed):
     assert np.any(np.abs(st[:, :, K.S_U]) >= par[:, R.LP_U_MAX]), "no coil voltage limit"
     assert np.any(np.abs(st[:, :, K.S_E]) > par[:, R.LP_E_MAX]), "no carriage stop"
     assert np.any(np.abs(st[:, :, K.S_X]) > par[:, R.LP_X_LIM]), "no spool stop"
-    assert np.any(st[:, :, K.S_PA] > par[:, R.LP_P_RELIEF]) or np.any(st[:, :, K.S_PB] > par[:, R.LP_P_RELIEF])
+    relief = par[:, R.LP_P_RELIEF]
+    assert np.any(st[:, :, K.S_PA] > relief) or np.any(st[:, :, K.S_PB] > relief), "no relief valve"
 
 
 def test_kernel_matches_bc97102_bit_for_bit_at_40_substeps():
