@@ -40,15 +40,14 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 from firmware_model import _layout as L_
-from firmware_model.carriage import follower_step
+from firmware_model.carriage import follower_consts, follower_step
 from firmware_model.coil import fallback_step
-from firmware_model.cylinder import chamber_pressure, cylinder_step, volumes
+from firmware_model.cylinder import chambers, cylinder_step
 from firmware_model.distributor import distributor_step, return_openings
-from firmware_model.pump import piston_radius, pump_volumes
+from firmware_model.pump import piston_phases, piston_radius, pump_volumes
 
 KERNEL_PARAMS = L_.KERNEL_PARAMS
 NP = L_.NP
@@ -83,7 +82,7 @@ NEUTRAL, SPOOL_POSITION, COIL_CURRENT = 0, 1, 2
 FTZ = 1e-100
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ftz(x):
     """x, or a zero of x's sign if |x| < FTZ: keeps the kernel out of subnormal arithmetic (NaN passes)."""
     if abs(x) < FTZ:
@@ -92,10 +91,12 @@ def _ftz(x):
 
 
 @njit(cache=True)
-def init_pistons(par, st, rp):
-    """Piston foot radii at the current rotor angle and eccentricity (after any external state change)."""
+def init_pistons(par, st, rp, ph):
+    """Piston foot radii at the current rotor angle and eccentricity (after any external state change),
+    and each piston's phase (cos, sin of 2πk/N) into ``ph`` (n, 2, N_max) for ``step_kernel``."""
     for a in range(st.shape[0]):
         n_p = int(par[a, 11])
+        piston_phases(n_p, ph[a])
         for k in range(n_p):
             ang = st[a, S_TH] + 2.0 * math.pi * k / n_p
             rp[a, k] = piston_radius(math.cos(ang), math.sin(ang), st[a, S_E], par[a, 13])
@@ -114,15 +115,19 @@ def check_inputs(mode, setp, fext):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _row(phi, r, i, zi, zx, X, Xd, ref):
     """Row r of the exact LTI step [Φ | Γ] applied to (i, zi, zx, X, Ẋ; ref)."""
     return phi[r, 0] * i + phi[r, 1] * zi + phi[r, 2] * zx + phi[r, 3] * X + phi[r, 4] * Xd + phi[r, 5] * ref
 
 
 @njit(cache=True)
-def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt, rec, do_rec):
-    """Advance every actuator by one tick dt = n_sub sub-steps; ``st`` and ``rp`` are updated in place."""
+def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub, dt, rec, do_rec):
+    """Advance every actuator by one tick dt = n_sub sub-steps; ``st`` and ``rp`` are updated in place.
+
+    ``ph``: the piston phases from ``init_pistons``. Per actuator, everything that does not change within
+    the tick is computed once before the sub-step loop, by the same expression as before (same bits).
+    """
     n = st.shape[0]
     h = dt / n_sub
     two_pi = 2.0 * math.pi
@@ -132,7 +137,7 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
         C_d, rho, omega, n_p = p[L_.C_D], p[L_.RHO], p[L_.OMEGA], int(p[L_.N_P])
         K_f, k_s, X_lim, i_max, u_max = p[L_.K_F], p[L_.K_S], p[L_.X_LIM], p[L_.I_MAX], p[L_.U_MAX]
         K_px, K_dx, K_ix, K_pi, K_ii = p[L_.K_PX], p[L_.K_DX], p[L_.K_IX], p[L_.K_PI], p[L_.K_II]
-        beta, p_v, C_lp = p[L_.BETA], p[L_.P_V], p[L_.C_LP]
+        beta, C_lp = p[L_.BETA], p[L_.C_LP]
         k_geo = C_d * two_pi * p[L_.R_V] * math.sqrt(2.0 / rho)
         c_pcr = 0.5 * rho * (p[L_.RE_CR] * p[L_.NU] / (2.0 * C_d)) ** 2
         stiff_e = beta / p[L_.V_E]
@@ -147,11 +152,10 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
         else:
             ref = 0.0 if md == NEUTRAL else _ftz(min(X_lim, max(-X_lim, setp[a])))
             phi = lti[a, 0]
-        cph = np.empty(n_p)
-        sph = np.empty(n_p)
-        for k in range(n_p):
-            cph[k] = math.cos(two_pi * k / n_p)
-            sph[k] = math.sin(two_pi * k / n_p)
+        fc = follower_consts(
+            p[L_.S_E], p[L_.M_E], p[L_.X_LK], p[L_.B_E], p[L_.K_STOP_E], p[L_.C_STOP_E], c_pcr
+        )
+        ph_a, rp_a = ph[a], rp[a]
         c_half = math.cos(0.5 * omega * h)
         s_half = math.sin(0.5 * omega * h)
 
@@ -162,7 +166,7 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
         WA, WB = st[a, S_WA], st[a, S_WB]
         vpa, vpb = st[a, S_VPA], st[a, S_VPB]
         PA, PB = st[a, S_PA], st[a, S_PB]
-        voidA, voidB = st[a, S_VOIDA], st[a, S_VOIDB]
+        ch = chambers(WA, WB, Y, p)  # (V_A, V_B, P_A, ., void_A, P_B, ., void_B) at the sub-step's start
         qacc = 0.0
         istar = 0.0
 
@@ -196,11 +200,11 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
             E0 = E
             Pe1, Pe2, E, Ed = follower_step(
                 Pe1, Pe2, E, Ed, X0, X, h, P_s, p[L_.S_E], p[L_.M_E], p[L_.E_MAX], stiff_e, p[L_.X_LK],
-                p[L_.B_E], p[L_.K_STOP_E], p[L_.C_STOP_E], k_geo, c_pcr,
+                p[L_.B_E], p[L_.K_STOP_E], p[L_.C_STOP_E], k_geo, c_pcr, fc,
             )  # fmt: skip
             E, Ed = _ftz(E), _ftz(Ed)
             # 3. pump
-            vol1, vol2 = pump_volumes(th, omega, h, E, p[L_.R_B], p[L_.S_P], cph, sph, c_half, s_half, rp[a])
+            vol1, vol2 = pump_volumes(th, omega, h, E, p[L_.R_B], p[L_.S_P], n_p, ph_a, c_half, s_half, rp_a)
             th += omega * h
             if th >= two_pi:
                 th -= two_pi
@@ -215,11 +219,10 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
             dist = _ftz(distributor_step(dist, E, p[L_.E_DIST], p[L_.TAU_D], h))
             phiA1, phiB1 = return_openings(dist)
             # 5. cylinder
-            WA, WB, Y, Yd = cylinder_step(WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, phiA1, phiB1, lf, h, p)
+            WA, WB, Y, Yd = cylinder_step(WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, phiA1, phiB1, lf, h, p, ch)
             Y, Yd = _ftz(Y), _ftz(Yd)
-            VA, VB = volumes(Y, p)
-            PA, _, voidA = chamber_pressure(WA, VA, beta, p_v)
-            PB, _, voidB = chamber_pressure(WB, VB, beta, p_v)
+            ch = chambers(WA, WB, Y, p)
+            PA, PB = ch[2], ch[5]
             vpa += h * qA
             vpb += h * qB
             qacc += h * (qA - qB)
@@ -234,5 +237,5 @@ def step_kernel(par, lti, st, rp, mode, setp, fext, leak, supf, stuck, n_sub, dt
         st[a, S_WA], st[a, S_WB], st[a, S_PA], st[a, S_PB] = WA, WB, PA, PB
         st[a, S_QP] = qacc / dt
         st[a, S_PSUP] = P_s
-        st[a, S_VOIDA], st[a, S_VOIDB], st[a, S_VPA], st[a, S_VPB] = voidA, voidB, vpa, vpb
+        st[a, S_VOIDA], st[a, S_VOIDB], st[a, S_VPA], st[a, S_VPB] = ch[4], ch[7], vpa, vpb
         st[a, S_IREF], st[a, S_XREF] = istar, (X if md == COIL_CURRENT else ref)

@@ -59,7 +59,7 @@ def lti_matrices(p: IEHAParams, h: float) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def fallback_step(i, zi, zx, X, Xd, md, ref, h, stuck, p):
     """One sub-step with limits: explicit position loop, implicit current loop + coil, implicit spool.
 

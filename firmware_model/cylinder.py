@@ -28,7 +28,7 @@ from firmware_model.carriage import GAMMA
 from firmware_model.friction import friction
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def chamber_pressure(w, v, beta, p_v):
     """(P, 1 if liquid else 0, void volume) of a chamber of volume v holding oil w."""
     p = beta * (w - v) / v
@@ -37,7 +37,7 @@ def chamber_pressure(w, v, beta, p_v):
     return p, 1.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def volumes(Y, p):
     """Chamber volumes (A, B), kept positive even deep in an end-stop penalty."""
     return (
@@ -46,13 +46,27 @@ def volumes(Y, p):
     )
 
 
-@njit(cache=True)
-def cylinder_rhs(WA, WB, Y, Yd, qA, qB, fx, phiA, phiB, lf, p):
-    """Derivatives of (W_A, W_B, Y, Ẏ) and the Jacobian entries J11 J12 J13 J21 J22 J23 J41 J42 J43 J44."""
-    beta, S_c, L, m, k_st, c_st = p[I.BETA], p[I.S_C], p[I.STROKE], p[I.M], p[I.K_STOP], p[I.C_STOP]
+@njit(cache=True, inline="always")
+def chambers(WA, WB, Y, p):
+    """Both chambers at (W_A, W_B, Y): (V_A, V_B, P_A, liquid_A, void_A, P_B, liquid_B, void_B).
+
+    Computed once per sub-step: the end of one sub-step is the start of the next (``cylinder_step``'s ``ch``).
+    """
+    beta, p_v = p[I.BETA], p[I.P_V]
     VA, VB = volumes(Y, p)
-    PA, kA, _ = chamber_pressure(WA, VA, beta, p[I.P_V])
-    PB, kB, _ = chamber_pressure(WB, VB, beta, p[I.P_V])
+    PA, kA, voidA = chamber_pressure(WA, VA, beta, p_v)
+    PB, kB, voidB = chamber_pressure(WB, VB, beta, p_v)
+    return VA, VB, PA, kA, voidA, PB, kB, voidB
+
+
+@njit(cache=True, inline="always")
+def cylinder_rhs(WA, WB, Y, Yd, qA, qB, fx, phiA, phiB, lf, p, ch):
+    """Derivatives of (W_A, W_B, Y, Ẏ) and the Jacobian entries J11 J12 J13 J21 J22 J23 J41 J42 J43 J44.
+
+    ``ch`` = ``chambers(W_A, W_B, Y, p)``.
+    """
+    beta, S_c, L, m, k_st, c_st = p[I.BETA], p[I.S_C], p[I.STROKE], p[I.M], p[I.K_STOP], p[I.C_STOP]
+    VA, VB, PA, kA, _, PB, kB, _ = ch
     sA = kA * beta / VA  # ∂P_A/∂W_A
     sB = kB * beta / VB
     pAY = -kA * beta * WA * S_c / (VA * VA)  # ∂P_A/∂Y
@@ -88,7 +102,7 @@ def cylinder_rhs(WA, WB, Y, Yd, qA, qB, fx, phiA, phiB, lf, p):
     )  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _solve(F1, F2, F3, F4, J11, J12, J13, J21, J22, J23, J41, J42, J43, J44, g):
     """(I − gJ) k = F for the cylinder's pattern (J34 = 1), in closed form."""
     m11 = 1.0 - g * J11
@@ -108,15 +122,19 @@ def _solve(F1, F2, F3, F4, J11, J12, J13, J21, J22, J23, J41, J42, J43, J44, g):
     return a1 + b1 * k4, a2 + b2 * k4, F3 + g * k4, k4
 
 
-@njit(cache=True)
-def cylinder_step(WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, phiA1, phiB1, lf, h, p):
-    """One ROS2 step; qA, qB: mean pump flows over the step; φ: return openings at its start and end."""
+@njit(cache=True, inline="always")
+def cylinder_step(WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, phiA1, phiB1, lf, h, p, ch):
+    """One ROS2 step; qA, qB: mean pump flows over the step; φ: return openings at its start and end.
+
+    ``ch`` = ``chambers(WA, WB, Y, p)`` at the start of the step (the caller has it from the previous one).
+    """
     F1, F2, F3, F4, J11, J12, J13, J21, J22, J23, J41, J42, J43, J44 = cylinder_rhs(
-        WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, lf, p
+        WA, WB, Y, Yd, qA, qB, fx, phiA0, phiB0, lf, p, ch
     )
     g = GAMMA * h
     a, b, c, d = _solve(F1, F2, F3, F4, J11, J12, J13, J21, J22, J23, J41, J42, J43, J44, g)
-    r = cylinder_rhs(WA + h * a, WB + h * b, Y + h * c, Yd + h * d, qA, qB, fx, phiA1, phiB1, lf, p)
+    W1, W2, Y1 = WA + h * a, WB + h * b, Y + h * c
+    r = cylinder_rhs(W1, W2, Y1, Yd + h * d, qA, qB, fx, phiA1, phiB1, lf, p, chambers(W1, W2, Y1, p))
     a2, b2, c2, d2 = _solve(
         r[0] - 2.0 * a, r[1] - 2.0 * b, r[2] - 2.0 * c, r[3] - 2.0 * d,
         J11, J12, J13, J21, J22, J23, J41, J42, J43, J44, g,

@@ -11,7 +11,7 @@ from __future__ import annotations
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def distributor_step(d, E, E_dist, tau_d, h):
     """New distributor position in [−1, 1] after a sub-step h (implicit Euler for the optional lag)."""
     target = min(1.0, max(-1.0, E / E_dist))
@@ -20,7 +20,7 @@ def distributor_step(d, E, E_dist, tau_d, h):
     return target
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def return_openings(d):
     """(φ_A, φ_B): fraction of the return-path conductance G_d open from chamber A / B to the reservoir."""
     return max(-d, 0.0), max(d, 0.0)

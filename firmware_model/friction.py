@@ -13,7 +13,7 @@ import math
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def friction(v, F_c, F_s, v_s, v_t, b_v):
     """Friction force opposing v, and dF/dv.
 

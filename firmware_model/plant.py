@@ -142,6 +142,7 @@ class Plant:
         self._lti = np.ascontiguousarray(np.stack([lti_matrices(p, h) for p in self.params_list]))
         self._st = np.zeros((self.n, K.NS))
         self._rp = np.zeros((self.n, max(p.N for p in self.params_list)))
+        self._ph = np.zeros((self.n, 2, self._rp.shape[1]))  # piston phases (cos, sin), set by reset
         self._T_oil_ro = np.array([p.T_oil for p in self.params_list])
         self._T_oil_ro.flags.writeable = False
         self._leak = np.ones(self.n)
@@ -197,7 +198,7 @@ class Plant:
             st[a, K.S_WA] = p.V_dA + p.S_c * p.Y0
             st[a, K.S_WB] = p.V_dB + p.S_c * (p.stroke - p.Y0)
             st[a, K.S_PSUP] = p.P_s
-        K.init_pistons(self._par, st, self._rp)
+        K.init_pistons(self._par, st, self._rp, self._ph)
         self.tick_count = 0
         self._snapshot: PlantState | None = None
 
@@ -253,8 +254,8 @@ class Plant:
     def _advance(self, mode: np.ndarray, sp: np.ndarray, fx: np.ndarray, record: bool) -> np.ndarray | None:
         rec = np.zeros((self.n_sub, self.n, K.NR)) if record else self._norec
         K.step_kernel(
-            self._par, self._lti, self._st, self._rp, mode, sp, fx, self._leak, self._supf, self._stuck,
-            self.n_sub, self.dt, rec, record,
+            self._par, self._lti, self._st, self._rp, self._ph, mode, sp, fx, self._leak, self._supf,
+            self._stuck, self.n_sub, self.dt, rec, record,
         )  # fmt: skip
         self.tick_count += 1
         self._snapshot = None

@@ -21,18 +21,18 @@ import math
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def piston_radius(c, s, e, rb):
     """r(θ, E) for cos θ = c, sin θ = s (eqs. 1-2; its time derivative is eq. 14)."""
     return -e * c + math.sqrt(rb * rb - e * e * s * s)
 
 
-@njit(cache=True)
-def pump_volumes(th, omega, h, E1, R_b, S_p, cph, sph, c_half, s_half, rp_row):
+@njit(cache=True, inline="always")
+def pump_volumes(th, omega, h, E1, R_b, S_p, n_p, ph_row, c_half, s_half, rp_row):
     """Volumes discharged through port 1 and port 2 while the rotor turns from th to th + ωh and E -> E1.
 
-    ``rp_row`` holds each piston's r at the start and is updated in place. ``cph, sph``: cos/sin of the
-    piston phases 2πk/N; ``c_half, s_half``: cos/sin of ωh/2.
+    ``rp_row`` holds each piston's r at the start and is updated in place. ``ph_row``: (2, >= n_p), cos and
+    sin of the piston phases 2πk/N (``piston_phases``); ``c_half, s_half``: cos/sin of ωh/2.
     """
     cmid = math.cos(th + 0.5 * omega * h)
     smid = math.sin(th + 0.5 * omega * h)
@@ -40,15 +40,25 @@ def pump_volumes(th, omega, h, E1, R_b, S_p, cph, sph, c_half, s_half, rp_row):
     s1 = smid * c_half + cmid * s_half
     vol1 = 0.0
     vol2 = 0.0
-    for k in range(cph.shape[0]):
-        r1 = piston_radius(c1 * cph[k] - s1 * sph[k], s1 * cph[k] + c1 * sph[k], E1, R_b)
+    for k in range(n_p):
+        ck, sk = ph_row[0, k], ph_row[1, k]
+        r1 = piston_radius(c1 * ck - s1 * sk, s1 * ck + c1 * sk, E1, R_b)
         dv = S_p * (r1 - rp_row[k])
         rp_row[k] = r1
-        if smid * cph[k] + cmid * sph[k] < 0.0:  # mid-step angle in (π, 2π)
+        if smid * ck + cmid * sk < 0.0:  # mid-step angle in (π, 2π)
             vol2 -= dv
         else:
             vol1 -= dv
     return vol1, vol2
+
+
+@njit(cache=True, inline="always")
+def piston_phases(n_p, ph_row):
+    """cos and sin of the piston phases 2πk/N into ph_row[0, :N], ph_row[1, :N] (once per reset)."""
+    two_pi = 2.0 * math.pi
+    for k in range(n_p):
+        ph_row[0, k] = math.cos(two_pi * k / n_p)
+        ph_row[1, k] = math.sin(two_pi * k / n_p)
 
 
 def mean_flow_eq5(N: int, E: float, S_p: float, omega_rad_s: float) -> float:

@@ -6,8 +6,11 @@ cache, a loaded machine) inside its first tick; the controller on the other end 
 process that runs the model calls :func:`warmup` before its loop: it runs the code paths the loops use —
 ``DeviceBatch.tick`` (plant step + sensors), ``Plant.step(record=True)``, ``Sensors.measure`` of a
 read-only snapshot and of a plain state object — on a throw-away single actuator, which makes numba
-compile or load every signature they need (21 cache index files: the 5 kernels and the 16 component
-functions they inline). A warm cache makes this a load of ~1 s; nothing here touches the caller's devices.
+compile or load every signature they need (one cache index file per kernel: ``step_kernel``,
+``init_pistons``, ``check_inputs``, ``sensors._measure_kernel``). The plant's component functions are
+``inline="always"``: numba inlines their code into the kernel that calls them, so they have no compiled
+code or cache file of their own. A warm cache makes this a load of ~1 s; nothing here touches the caller's
+devices.
 
 Pure apart from numba's own cache files: no wall clock, no I/O of ours, fixed inputs.
 """
@@ -45,13 +48,18 @@ def dispatchers() -> dict[str, Any]:
     return out
 
 
+def kernels() -> dict[str, Any]:
+    """The compiled entry points among ``dispatchers()``: those not inlined into a caller."""
+    return {k: d for k, d in dispatchers().items() if d.targetoptions.get("inline", "never") == "never"}
+
+
 def cache_is_warm() -> bool:
     """True if numba's on-disk cache holds a fresh entry for every model kernel (so no compile is due).
 
     Reads numba's cache index (stamp = the source file's mtime and size); any doubt counts as cold.
     """
     try:
-        for d in dispatchers().values():
+        for d in kernels().values():
             cache = getattr(d, "_cache", None)
             index = cache._cache_file._load_index() if cache is not None else {}
             if not index:

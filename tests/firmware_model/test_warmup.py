@@ -11,13 +11,13 @@ def _signatures() -> dict[str, int]:
 
 def test_warmup_covers_every_kernel_signature_the_runtime_uses():
     W.warmup()
-    names = set(W.dispatchers())
-    # the 5 kernels and the 16 component functions they inline: one cache index file each
-    assert len(names) == 21 and {"_kernel.step_kernel", "sensors._measure_kernel"} <= names
+    names = set(W.kernels())
+    # the 4 compiled kernels: one cache index file each (the component functions are inlined into them)
+    entry = {"_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel"}
+    assert entry <= names
+    assert len(W.dispatchers()) > len(names)
     before = _signatures()
-    # the entry points called from Python have their signatures now; the component functions they inline
-    # have one only after a compile (a kernel loaded from the cache brings its callees' code with it)
-    entry = ("_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel")
+    # the entry points called from Python have their signatures now (inlined functions never get one)
     assert all(before[k] >= 1 for k in entry) and before["sensors._measure_kernel"] == 3
 
     from emulator.api import Emulator
