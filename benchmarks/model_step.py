@@ -14,6 +14,11 @@ exactly 0 (what a settled closed loop on quantised feedback sends) or in NEUTRAL
 that its states have decayed towards zero, timed in alternation with one following a moving setpoint (5 Hz,
 10 µm sine); ``ratio_setpoint0_vs_moving`` ≈ 1 means rest costs no more than motion (states sinking into
 subnormal floats made it 4-7x, see ``_kernel.py``).
+
+Old vs new kernel (``kernel_bc97102_*``): the kernel as released in bc97102, frozen in
+tests/firmware_model/reference_kernel.py, and the current one step copies of the same batch (1, 16, 32
+actuators, the paper's step experiment) in alternation in this run; ``kernel_speedup_n*`` is old / new CPU
+time per actuator-tick, and ``kernel_bits_equal`` says whether the two ended in bit-identical states.
 """
 
 from __future__ import annotations
@@ -31,8 +36,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "firmware_model"))
 
+import reference_kernel
 import reference_model
 
+from firmware_model import _kernel as K
 from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant, simulate
 from firmware_model.types import DriveMode
@@ -93,6 +100,43 @@ def _rest_vs_moving(p: IEHAParams, ticks: int, repeats: int) -> dict[str, tuple[
     return {k: (statistics.median(cpu[k]), statistics.median(wall[k])) for k in cpu}
 
 
+def _old_vs_new(p: IEHAParams, n: int, ticks: int, repeats: int) -> tuple[float, float, bool]:
+    """Median CPU seconds per actuator-tick of bc97102's kernel and of the current one; states bit-equal?"""
+    plant = Plant(p, n)
+    mode = np.full(n, int(DriveMode.SPOOL_POSITION), dtype=np.int64)
+    sp = np.full(n, p.E_max)
+    fx = np.zeros(n)
+    norec = np.zeros((1, 1, reference_kernel.NR))
+    st, rp = plant._st.copy(), plant._rp.copy()
+
+    def old() -> None:
+        reference_kernel.step_kernel(
+            plant._par, plant._lti, st, rp, mode, sp, fx, plant._leak, plant._supf, plant._stuck,
+            plant.n_sub, plant.dt, norec, False,
+        )  # fmt: skip
+
+    def new() -> None:  # the kernel call of Plant.step, without its Python-side checks (as old())
+        K.step_kernel(
+            plant._par, plant._lti, plant._st, plant._rp, plant._ph, mode, sp, fx, plant._leak, plant._supf,
+            plant._stuck, plant.n_sub, plant.dt, norec, False,
+        )  # fmt: skip
+
+    old()
+    new()
+    equal = True
+    times: dict[str, list[float]] = {"old": [], "new": []}
+    for _ in range(repeats):  # both from the same reset state, in alternation
+        plant.reset()
+        st[:], rp[:] = plant._st, plant._rp
+        for name, fn in (("old", old), ("new", new)):
+            c0 = time.thread_time()
+            for _ in range(ticks):
+                fn()
+            times[name].append((time.thread_time() - c0) / ticks / n)
+        equal &= bool(np.array_equal(st.view(np.int64), plant._st.view(np.int64)))
+    return statistics.median(times["old"]), statistics.median(times["new"]), equal
+
+
 def _compare(p: IEHAParams) -> dict[str, float]:
     run = simulate(p, 500, DriveMode.SPOOL_POSITION, p.E_max)
     ref = reference_model.solve(p, 0.5, lambda _t: p.E_max, t_eval=run["t"])
@@ -117,6 +161,7 @@ def main() -> int:
     single_state = _per_tick(1, p, ticks, args.repeats, with_state=True)
     batch = _per_tick(32, p, ticks, args.repeats)
     rest = _rest_vs_moving(p, ticks, args.repeats)
+    kernels = {n: _old_vs_new(p, n, ticks, args.repeats) for n in (1, 16, 32)}
     c0, w0 = time.thread_time(), time.perf_counter()
     reference_model.solve(p, args.horizon, lambda _t: p.E_max)
     t_ref, t_ref_wall = time.thread_time() - c0, time.perf_counter() - w0
@@ -135,6 +180,10 @@ def main() -> int:
         "us_per_tick_moving_setpoint": rest["moving"][0] * 1e6,
         "ratio_setpoint0_vs_moving": rest["setpoint0"][0] / rest["moving"][0],
         "ratio_neutral_vs_moving": rest["neutral"][0] / rest["moving"][0],
+        **{f"kernel_bc97102_us_per_actuator_tick_n{n}": o * 1e6 for n, (o, _, _) in kernels.items()},
+        **{f"kernel_now_us_per_actuator_tick_n{n}": w * 1e6 for n, (_, w, _) in kernels.items()},
+        **{f"kernel_speedup_n{n}": o / w for n, (o, w, _) in kernels.items()},
+        "kernel_bits_equal": all(eq for _, _, eq in kernels.values()),
         "us_per_tick_single_wall": single[1] * 1e6,
         "us_per_actuator_tick_batch32_wall": batch[1] * 1e6 / 32,
         "us_per_tick_setpoint0_wall": rest["setpoint0"][1] * 1e6,
@@ -151,7 +200,7 @@ def main() -> int:
         print(json.dumps(res))
     else:
         for k, v in res.items():
-            print(f"{k:34s} {v:.4g}" if isinstance(v, float) else f"{k:34s} {v}")
+            print(f"{k:40s} {v:.4g}" if isinstance(v, float) else f"{k:40s} {v}")
     return 0
 
 
