@@ -156,6 +156,7 @@ def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub
             p[L_.S_E], p[L_.M_E], p[L_.X_LK], p[L_.B_E], p[L_.K_STOP_E], p[L_.C_STOP_E], c_pcr
         )
         ph_a, rp_a = ph[a], rp[a]
+        i_ff = k_s * ref / K_f  # the position loop's feed-forward current (ref is constant over the tick)
         c_half = math.cos(0.5 * omega * h)
         s_half = math.sin(0.5 * omega * h)
 
@@ -173,7 +174,7 @@ def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub
         for j in range(n_sub):
             # 1. inner loop + coil + spool: exact LTI step unless a limit is active
             X0 = X
-            istar = ref if md == COIL_CURRENT else k_s * ref / K_f + K_px * (ref - X) + K_ix * zx - K_dx * Xd
+            istar = ref if md == COIL_CURRENT else i_ff + K_px * (ref - X) + K_ix * zx - K_dx * Xd
             u_now = K_pi * (istar - i) + K_ii * zi
             if (
                 not is_stuck
@@ -190,7 +191,7 @@ def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub
                 i, zi, X, Xd = i1, zi1, X1, Xd1
                 zx = zx1 if (K_ix > 0.0 and md != COIL_CURRENT) else 0.0
                 if md != COIL_CURRENT:
-                    istar = k_s * ref / K_f + K_px * (ref - X) + K_ix * zx - K_dx * Xd
+                    istar = i_ff + K_px * (ref - X) + K_ix * zx - K_dx * Xd
                 u = K_pi * (istar - i) + K_ii * zi
             else:
                 i, zi, zx, X, Xd, u, istar = fallback_step(i, zi, zx, X, Xd, md, ref, h, is_stuck, p)
