@@ -30,9 +30,17 @@ Plain comparisons: same inputs -> same bits, with and without JIT; no fastmath a
 CPU mode (both would change float semantics well beyond this kernel). Only a value within 1e-100 of zero
 ever changes; the one tie that can move is the pump's port routing at E0 + E = 0 (matters only if C_lp > 0).
 
+Speed (the sub-step is bound by the CPU's one divide/square-root unit: ~60 divisions and ~26 square roots
+each): the component functions are ``inline="always"``, so the compiler sees one body and drops what is
+never used (the Jacobian of the second ROS2 stage, the repeated (I − γhJ) eliminations); what is constant
+over a tick is computed once per actuator before the sub-step loop (``follower_consts``, the feed-forward
+current, the piston phases at reset), and a sub-step's end chamber state is the next one's start. Each is
+the same expression on the same values as before, so the result is the same to the bit (checked against
+bc97102's kernel in tests/firmware_model/test_kernel_bit_identity.py; no fastmath, no reassociation).
+
 Everything is plain scalar float64 code: with NUMBA_DISABLE_JIT=1 the same functions run as Python.
 Developers: numba's on-disk cache (``cache=True``) is invalidated by changes to the file of the cached
-function only, not of the component functions it inlines — after editing a component module, delete
+function only, not of the component functions inlined into it — after editing a component module, delete
 ``firmware_model/__pycache__/*.nb[ic]`` (a clean clone, as in CI, is always fresh).
 """
 
