@@ -1,6 +1,6 @@
 """Cost of the plant model: one 1 ms tick, 1 actuator and per actuator in a batch of 32, vs the reference.
 
-    .venv/bin/python benchmarks/model_step.py [--json] [--horizon 0.1] [--compare] [--parallel]
+    .venv/bin/python benchmarks/model_step.py [--json] [--horizon 0.1] [--compare]
 
 All figures come from one run, side by side (the machine is shared and noisy): medians over repeats, JIT
 compilation excluded (warm-up). The cost is this process's CPU time (``time.thread_time``: other processes'
@@ -154,7 +154,6 @@ def main() -> int:
     ap.add_argument("--horizon", type=float, default=0.1, help="s of the step experiment for the ratio")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--compare", action="store_true", help="also the model-vs-reference errors (0.5 s step)")
-    ap.add_argument("--parallel", action="store_true", help="also the opt-in threaded kernel, 16 actuators")
     args = ap.parse_args()
     p = IEHAParams()
     ticks = round(args.horizon / p.dt)
@@ -197,26 +196,6 @@ def main() -> int:
     }
     if args.compare:
         res.update(_compare(p))
-    if args.parallel:  # wall clock here: CPU time of this thread would not count the workers
-        serial = Plant(p, 16)
-        threaded = Plant(p, 16, parallel=True)
-        mode = np.full(16, int(DriveMode.SPOOL_POSITION), dtype=np.int64)
-        sp, fx = np.full(16, p.E_max), np.zeros(16)
-        walls: dict[str, list[float]] = {"serial": [], "parallel": []}
-        for pl in (serial, threaded):
-            pl.step_arrays(mode, sp, fx)
-        for _ in range(args.repeats):
-            for name, pl in (("serial", serial), ("parallel", threaded)):
-                w0 = time.perf_counter()
-                for _ in range(ticks):
-                    pl.step_arrays(mode, sp, fx)
-                walls[name].append((time.perf_counter() - w0) / ticks)
-        ws, wp = statistics.median(walls["serial"]), statistics.median(walls["parallel"])
-        res["us_per_tick_n16_serial_wall"] = ws * 1e6
-        res["us_per_tick_n16_parallel_wall"] = wp * 1e6
-        res["parallel_speedup_n16_wall"] = ws / wp
-        same = np.array_equal(serial._st.view(np.int64), threaded._st.view(np.int64))
-        res["parallel_bits_equal"] = bool(same)
     if args.json:
         print(json.dumps(res))
     else:

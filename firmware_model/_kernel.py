@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit, prange
+from numba import njit
 
 from firmware_model import _layout as L_
 from firmware_model.carriage import follower_consts, follower_step
@@ -139,7 +139,7 @@ def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub
     n = st.shape[0]
     h = dt / n_sub
     two_pi = 2.0 * math.pi
-    for a in prange(n):  # = range here; threads only in the opt-in ``parallel_step_kernel``
+    for a in range(n):
         p = par[a]
         P_s = p[L_.P_S] * supf[a]
         C_d, rho, omega, n_p = p[L_.C_D], p[L_.RHO], p[L_.OMEGA], int(p[L_.N_P])
@@ -248,19 +248,3 @@ def step_kernel(par, lti, st, rp, ph, mode, setp, fext, leak, supf, stuck, n_sub
         st[a, S_PSUP] = P_s
         st[a, S_VOIDA], st[a, S_VOIDB], st[a, S_VPA], st[a, S_VPB] = ch[4], ch[7], vpa, vpb
         st[a, S_IREF], st[a, S_XREF] = istar, (X if md == COIL_CURRENT else ref)
-
-
-_parallel: dict[str, object] = {}  # not a module-level dispatcher: warmup's cache check lists only those
-
-
-def parallel_step_kernel():  # type: ignore[no-untyped-def]
-    """``step_kernel`` compiled with ``parallel=True``: the actuators of a batch on numba's threads.
-
-    Opt-in (``Plant(..., parallel=True)``), off by default: the emulator runs in realtime on shared 2-core
-    machines, where threads compete with the loop. Each actuator's arithmetic is the same as in
-    ``step_kernel`` and actuators share nothing, so the result is bit-identical (tested). Compiled on first
-    use in each process and not cached on disk (its cache entry would share ``step_kernel``'s index file).
-    """
-    if "kernel" not in _parallel:
-        _parallel["kernel"] = njit(parallel=True)(step_kernel.py_func)
-    return _parallel["kernel"]

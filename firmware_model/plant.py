@@ -129,13 +129,9 @@ class Plant:
     Fault modifiers, (n,) arrays settable at any time (in place or by assignment):
     ``leak_factor`` (× internal/external leakage, default 1), ``supply_factor`` (× P_s and P_rp, < 1 = supply
     loss), ``spool_stuck`` (bool: spool frozen where it is; coil still driven).
-    ``parallel=True`` steps the actuators on numba's threads (opt-in, same bits: see
-    ``_kernel.parallel_step_kernel``); the default is one thread, as realtime on shared machines wants.
     """
 
-    def __init__(
-        self, params: IEHAParams | Sequence[IEHAParams], n: int | None = None, parallel: bool = False
-    ) -> None:
+    def __init__(self, params: IEHAParams | Sequence[IEHAParams], n: int | None = None) -> None:
         self.params_list = _as_param_list(params, n)
         self.params = self.params_list[0]
         self.n = len(self.params_list)
@@ -154,7 +150,6 @@ class Plant:
         self._stuck = np.zeros(self.n, dtype=np.bool_)
         self._norec = np.zeros((1, 1, K.NR))
         self._shape = (self.n,)
-        self._kernel = K.parallel_step_kernel() if parallel else K.step_kernel
         self.reset()
 
     # --- fault modifiers ------------------------------------------------------------------------------
@@ -258,7 +253,7 @@ class Plant:
 
     def _advance(self, mode: np.ndarray, sp: np.ndarray, fx: np.ndarray, record: bool) -> np.ndarray | None:
         rec = np.zeros((self.n_sub, self.n, K.NR)) if record else self._norec
-        self._kernel(
+        K.step_kernel(
             self._par, self._lti, self._st, self._rp, self._ph, mode, sp, fx, self._leak, self._supf,
             self._stuck, self.n_sub, self.dt, rec, record,
         )  # fmt: skip

@@ -131,19 +131,3 @@ def test_kernel_matches_bc97102_bit_for_bit_at_rest():
                       np.zeros((1, 1, R.NR)), False)  # fmt: skip
         assert np.array_equal(_bits(pl._st), _bits(st)), f"tick {k}"
     assert np.any(st[:, [K.S_X, K.S_XD, K.S_I]] == 0.0)  # flushed to zero
-
-
-def test_opt_in_parallel_kernel_matches_the_serial_one_bit_for_bit():
-    params = _params()
-    serial, par = Plant(params), Plant(params, parallel=True)
-    assert par._kernel is not serial._kernel
-    for k, (mode, sp, fx, leak, supf, stuck) in enumerate(_inputs(len(params), params[0], seed=5)):
-        for pl in (serial, par):
-            pl.leak_factor, pl.supply_factor, pl.spool_stuck = leak, supf, stuck
-        record = k % 11 == 0
-        r1 = serial.step(mode, sp, fx, record=record)
-        r2 = par.step(mode, sp, fx, record=record)
-        assert np.array_equal(_bits(serial._st), _bits(par._st)), f"tick {k}"
-        assert np.array_equal(_bits(serial._rp), _bits(par._rp)), f"tick {k}"
-        if record:
-            assert np.array_equal(_bits(r1), _bits(r2)), f"tick {k}"
