@@ -1,10 +1,16 @@
-"""A batch of IEHA devices: one Plant (n actuators) + one Sensors + one Firmware per node, one tick per call.
+"""A batch of IEHA devices: one Plant (n actuators), one Sensors, the firmware of n nodes; one tick per call.
 
 Tick order, the same for every node (CANopen-style synchronous sampling): the sensors sample the plant state
 at the start of tick k (t = k·1 ms), each node's firmware runs on those readings and on the inputs of this
 tick, then the plant advances one tick with the firmware's drive requests. The Feedback of tick k therefore
 carries the sample taken at t = k ms and ``Tick = k``; a command latched in tick k acts on the plant during
 [k, k+1) ms and shows in the Feedback of tick k+1 at the earliest — the one-tick latency of a real device.
+
+Two interfaces to the same tick: :meth:`DeviceBatch.tick` (dicts of :class:`NodeInput` ->
+:class:`NodeOutput`, for the API and tests) and :meth:`DeviceBatch.tick_io` over the arrays of
+``DeviceBatch.io`` (:class:`DeviceIO`, for the emulator's loop: no per-node Python on the tick's path except
+parameter access). Both give the same bits; the firmware of all nodes is one compiled call
+(``_firmware_kernel``), like the plant and the sensors.
 
 Pure and deterministic: with the same node ids, parameters, seed and the same sequence of inputs, every
 output is bit-identical (the only randomness is the Sensors' seeded generator).
@@ -18,14 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_model import _firmware_kernel as K
 from firmware_model.device_params import TICK_S, ActuatorLimits, FirmwareParams, ParamRequest
-from firmware_model.firmware import Firmware
+from firmware_model.firmware import Firmware, FirmwareBatch
 from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant
-from firmware_model.sensors import CHANNELS, Sensors
+from firmware_model.sensors import Sensors
 from firmware_model.types import DeviceState, FaultCode
 
-__all__ = ["DeviceBatch", "NodeInput", "NodeOutput"]
+__all__ = ["DeviceBatch", "DeviceIO", "NodeInput", "NodeOutput"]
 
 
 @dataclass(slots=True)
@@ -69,20 +76,76 @@ class NodeOutput:
     tick: int = 0
 
 
+_NO_PARAMS: Mapping[int, Sequence[ParamRequest]] = {}
+
+
+class DeviceIO:
+    """The per-tick arrays of a :class:`DeviceBatch` (docs: ``DeviceBatch.tick_io``); column i = node_ids[i].
+
+    Inputs, written by the caller before :meth:`DeviceBatch.tick_io` (``cmd`` and ``rej`` are cleared by it):
+    ``cmd`` int8 (a valid decoded Command was latched), ``mode``, ``reset`` (FaultReset), ``spool`` [m] with
+    ``has_spool``, ``current`` [A] with ``has_current``, ``rej`` (n, 6) rejection counts in
+    ``firmware.REJECTION_REASONS`` order, ``f_ext`` [N] (persistent). Outputs, valid until the next tick:
+    ``meas`` (9, n) readings in ``sensors.CHANNELS`` order, ``state``, ``fault``, ``fault_data``, ``tick``,
+    ``n_emerg`` and ``emerg`` (n, MAX_EMERG, 2) (FaultCode, FaultData), ``param_responses`` (node -> list of
+    response dicts, only nodes with requests), ``version``. The arrays are views of the firmware's and are
+    reused every tick: write into them, never rebind them.
+    """
+
+    __slots__ = (
+        "MAX_EMERG",
+        "cmd",
+        "current",
+        "emerg",
+        "f_ext",
+        "fault",
+        "fault_data",
+        "has_current",
+        "has_spool",
+        "meas",
+        "mode",
+        "n_emerg",
+        "param_responses",
+        "rej",
+        "reset",
+        "spool",
+        "state",
+        "tick",
+        "version",
+    )  # fmt: skip
+
+    def __init__(self, fwb: FirmwareBatch) -> None:
+        self.cmd, self.has_spool = fwb.ci[K.CI_CMD], fwb.ci[K.CI_HAS_SPOOL]
+        self.has_current = fwb.ci[K.CI_HAS_CURRENT]
+        self.mode, self.reset = fwb.cf[K.CF_MODE], fwb.cf[K.CF_RESET]
+        self.spool, self.current = fwb.cf[K.CF_SPOOL], fwb.cf[K.CF_CURRENT]
+        self.rej = fwb.rej
+        self.f_ext = np.zeros(fwb.n)
+        self.meas = fwb.meas
+        self.state, self.fault = fwb.I[K.I_STATE], fwb.I[K.I_FAULT]
+        self.fault_data = fwb.F[K.F_FAULT_DATA]
+        self.tick = -1
+        self.n_emerg, self.emerg = fwb.I[K.I_N_EMERG], fwb.emerg
+        self.MAX_EMERG = K.MAX_EMERG
+        self.param_responses: dict[int, list[dict[str, float]]] = {}
+        self.version = np.array([fw.version for fw in fwb.members], dtype=np.int64)
+
+
 _NO_INPUT = NodeInput()
-_INT = {m: int(m) for e in (DeviceState, FaultCode) for m in e}  # enum member -> plain int, no int() call
+_STATES = tuple(DeviceState)
+_FAULTS = tuple(FaultCode)
 
 
 class DeviceBatch:
-    """n IEHA nodes on one bus, simulated together (the plant and sensors are batched numpy/numba).
+    """n IEHA nodes on one bus, simulated together (plant, sensors and firmware are batched numba kernels).
 
     ``node_ids``: CAN node ids (1..16), column i of the plant is ``node_ids[i]``. ``params``: one IEHAParams
     for all or one per node. ``firmware_params``: one FirmwareParams for all (each node gets its own copy,
     so a parameter write reaches only that node) or one per node.
 
     Fault injection: ``plant.leak_factor / supply_factor / spool_stuck`` and ``sensors.bias / noise / stuck``
-    are (n,) arrays indexed by ``index(node)``; the external force comes with each ``NodeInput.f_ext`` or
-    :meth:`set_external_force`.
+    are (n,) arrays indexed by ``index(node)``; the external force comes with each ``NodeInput.f_ext``,
+    ``io.f_ext`` or :meth:`set_external_force`.
     """
 
     def __init__(
@@ -112,18 +175,16 @@ class DeviceBatch:
         self.seed = int(seed)
         self.plant = Plant(plist, n)
         self.sensors = Sensors(plist, n, seed=self.seed)
-        self.firmware = [
-            Firmware(nid, fp, ActuatorLimits.from_plant_params(p))
-            for nid, p, fp in zip(self.node_ids, plist, fwp, strict=True)
-        ]
+        limits = [ActuatorLimits.from_plant_params(p) for p in plist]
+        self._fwb = fwb = FirmwareBatch(self.node_ids, fwp, limits)
+        self.firmware: list[Firmware] = fwb.members
+        self.io = DeviceIO(fwb)
         self._index = {nid: i for i, nid in enumerate(self.node_ids)}
-        self._pairs = list(zip(self.node_ids, self.firmware, strict=True))
-        self._f_ext = np.zeros(n)
-        self._drive = [0] * n
-        self._setpoint = [0.0] * n
-        self._mode_arr = np.zeros(n, dtype=np.int64)  # reused plant inputs (the plant does not keep them)
-        self._sp_arr = np.zeros(n)
-        self._meas = np.empty((len(CHANNELS), n))  # reused sensor readings (read out by tolist)
+        self._drive = fwb.I[K.I_DRIVE]  # the firmware's drive requests: the plant's inputs, no copy
+        self._drive_sp = fwb.F[K.F_DRIVE_SP]
+        self._meas = self.io.meas
+        self._served: list[int] = []  # columns that answered parameter requests in the last tick
+        self._version = self.io.version.tolist()
         self.n = n
         self.tick_count = 0
 
@@ -139,7 +200,7 @@ class DeviceBatch:
         """Set the persistent external force F_c [N] on ``node`` (same as ``NodeInput(f_ext=force)``)."""
         if not math.isfinite(force):
             raise ValueError(f"external force must be finite, got {force}")
-        self._f_ext[self._index[node]] = force
+        self.io.f_ext[self._index[node]] = force
 
     def feedback_divider(self, node: int) -> int:
         """Parameter 5: Feedback is due every n-th tick of this node (the emulator schedules it)."""
@@ -168,7 +229,7 @@ class DeviceBatch:
             "i_coil": float(s.i_coil[i]),
             "Q_pump": float(s.Q_pump[i]),
             "P_supply": float(s.P_supply[i]),
-            "f_ext": float(self._f_ext[i]),
+            "f_ext": float(self.io.f_ext[i]),
             "t": float(s.t[i]),
             "state": fw.state,
             "fault": fw.fault,
@@ -180,59 +241,88 @@ class DeviceBatch:
         }
 
     # ------------------------------------------------------------------ the tick
+    def tick_io(self, param_requests: Mapping[int, Sequence[ParamRequest]] | None = None) -> None:
+        """Run one device tick for every node on the inputs in ``io``; the outputs are in ``io`` afterwards.
+
+        ``param_requests``: node -> requests, answered in order before the firmware step
+        (``io.param_responses``).
+        Raises ValueError (before anything advances) for a node id not in the batch.
+        """
+        fwb, io = self._fwb, self.io
+        if param_requests:
+            index = self._index
+            for nid in param_requests:
+                if nid not in index:
+                    raise ValueError(f"parameter requests for node {nid}, not in this batch {self.node_ids}")
+        responses = fwb.responses
+        if self._served:
+            for c in self._served:
+                responses[c] = []
+            self._served = []
+        if param_requests:
+            served = {}
+            for nid, reqs in param_requests.items():
+                if reqs:
+                    c = self._index[nid]
+                    serve = fwb.members[c].serve_param
+                    served[nid] = responses[c] = [serve(r) for r in reqs]
+                    self._served.append(c)
+            io.param_responses = served
+        elif io.param_responses:
+            io.param_responses = {}
+        plant = self.plant
+        # sensors read the plant's own state array: no snapshot, one compiled call
+        meas = self.sensors.measure_into(plant._st, plant._T_oil_ro, fwb.meas)
+        K.firmware_step(0, fwb.n, meas, fwb.cf, fwb.ci, fwb.rej, fwb.rejx, fwb.F, fwb.I, fwb.emerg)
+        plant.step_arrays(self._drive, self._drive_sp, io.f_ext)
+        io.tick = self.tick_count
+        self.tick_count += 1
+
     def tick(self, inputs: Mapping[int, NodeInput] | None = None) -> dict[int, NodeOutput]:
         """Run one device tick for every node; nodes absent from ``inputs`` received nothing this tick.
 
         Raises ValueError (before anything advances) for a node id not in the batch or a non-finite f_ext;
-        bus content never raises (bad commands are handled by the firmware).
+        bus content never raises (bad commands are handled by the firmware). Built on :meth:`tick_io`.
         """
-        inputs = inputs or {}
-        f_ext = self._f_ext
+        preq = None
         if inputs:
+            index = self._index
             for nid, inp in inputs.items():
-                if nid not in self._index:
+                if nid not in index:
                     raise ValueError(f"input for node {nid}, which is not in this batch {self.node_ids}")
                 if inp.f_ext is not None and not math.isfinite(inp.f_ext):
                     raise ValueError(f"node {nid}: f_ext must be finite, got {inp.f_ext}")
+            fwb, f_ext = self._fwb, self.io.f_ext
             for nid, inp in inputs.items():
+                c = index[nid]
                 if inp.f_ext is not None:
-                    f_ext[self._index[nid]] = inp.f_ext
+                    f_ext[c] = inp.f_ext
+                if inp.command is not None:
+                    fwb.load_command(c, inp.command)
+                if inp.rejections:
+                    fwb.load_rejections(c, inp.rejections)
+                if inp.param_requests:
+                    if preq is None:
+                        preq = {}
+                    preq[nid] = inp.param_requests
+        self.tick_io(preq)
 
-        plant = self.plant
-        # sensors read the plant's own state array: no snapshot, one compiled call, one tolist
-        pos, vel, p_a, p_b, spool, ecc, i_coil, p_sup, temp = self.sensors.measure_into(
-            plant._st, plant._T_oil_ro, self._meas
-        ).tolist()
-        drive, setpoint = self._drive, self._setpoint  # Python lists: cheaper per element than numpy
-
+        io = self.io
+        pos, vel, p_a, p_b, spool, ecc, i_coil, p_sup, temp = io.meas.tolist()
+        states, faults, n_emerg = io.state.tolist(), io.fault.tolist(), io.n_emerg.tolist()
+        ticks = self._fwb.I[K.I_TICK].tolist()
+        responses, version, emerg = io.param_responses, self._version, io.emerg
         out: dict[int, NodeOutput] = {}
-        get = inputs.get
-        for i, (nid, fw) in enumerate(self._pairs):
-            inp = get(nid, _NO_INPUT)
-            fw.step(
-                inp.command, inp.rejections, inp.param_requests,
-                pos[i], vel[i], p_a[i], p_b[i], spool[i], ecc[i], i_coil[i], p_sup[i],
-            )  # fmt: skip
-            drive[i] = fw.drive_mode
-            setpoint[i] = fw.drive_setpoint
-            state, tick, fault = fw.state, fw.tick, fw.fault
-            st = _INT[state]
+        for i, nid in enumerate(self.node_ids):
+            st, tick, fault = states[i], ticks[i], faults[i]
+            k = n_emerg[i]
+            em = [{"FaultCode": int(c), "FaultData": d} for c, d in emerg[i, :k].tolist()] if k else []
             out[nid] = NodeOutput(
                 {"Position": pos[i], "Velocity": vel[i], "PressureA": p_a[i], "PressureB": p_b[i],
                  "State": st, "Tick": tick},
                 {"Eccentricity": ecc[i], "SpoolPosition": spool[i], "CoilCurrent": i_coil[i],
                  "SupplyPressure": p_sup[i], "OilTemperature": temp[i]},
-                {"State": st, "FaultCode": _INT[fault], "UptimeMs": tick * TICK_S,
-                 "FirmwareVersion": fw.version},
-                fw.emergencies, fw.param_responses, state, fault, tick,
+                {"State": st, "FaultCode": fault, "UptimeMs": tick * TICK_S, "FirmwareVersion": version[i]},
+                em, (responses.get(nid) or []) if responses else [], _STATES[st], _FAULTS[fault], tick,
             )  # fmt: skip
-
-        if self.n == 1:  # element writes beat building arrays from lists for one node
-            self._mode_arr[0] = drive[0]
-            self._sp_arr[0] = setpoint[0]
-        else:
-            self._mode_arr[:] = drive
-            self._sp_arr[:] = setpoint
-        plant.step_arrays(self._mode_arr, self._sp_arr, f_ext)
-        self.tick_count += 1
         return out

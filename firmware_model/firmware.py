@@ -5,8 +5,10 @@ command of this tick (signal values in SI), the reasons why other Command frames
 requests, and the sensor readings sampled at the start of the tick. It decides what the voice-coil inner loop
 is asked to do (``drive_mode``, ``drive_setpoint``) for the plant step that follows.
 
-Pure and deterministic: no I/O, no clock, no randomness. The per-tick path uses plain attributes and avoids
-allocations except the output lists it must return.
+Pure and deterministic: no I/O, no clock, no randomness. The tick itself is compiled
+(``_firmware_kernel.firmware_step``) and runs over arrays: a :class:`FirmwareBatch` holds the state of n
+nodes, one column each, and a :class:`Firmware` is a view onto its column (a standalone ``Firmware(...)`` is
+a batch of one). Parameter access is served here in Python, before the compiled step of the tick.
 
 State machine (docs/firmware.md has the diagram and the fault table)::
 
@@ -25,6 +27,9 @@ import math
 from collections.abc import Mapping, Sequence
 from enum import IntEnum
 
+import numpy as np
+
+from firmware_model import _firmware_kernel as K
 from firmware_model.device_params import (
     PARAM_TABLE,
     TICK_S,
@@ -75,13 +80,101 @@ class Direction(IntEnum):
     B_OR_MAX = 2  # chamber B / the y_max end
 
 
-# Module-level aliases: the per-tick path avoids Enum attribute lookups and Enum construction.
-_BOOT, _DISABLED = DeviceState.BOOT, DeviceState.DISABLED
-_ENABLED, _FAULT = DeviceState.ENABLED, DeviceState.FAULT
-_ACTIVE = (_DISABLED, _ENABLED)
-_NEUTRAL = DriveMode.NEUTRAL
-_MODE_OF = {int(m): m for m in Mode}  # a float key 1.0 hashes like 1; NaN, ±inf, 1.5 miss
-_DRIVE_OF = {Mode.SPOOL_POSITION: DriveMode.SPOOL_POSITION, Mode.COIL_CURRENT: DriveMode.COIL_CURRENT}
+# Enum members by value (tuple lookups on the per-tick path, no Enum construction).
+_STATES = tuple(DeviceState)
+_FAULTS = tuple(FaultCode)
+_MODES = tuple(Mode)
+_DRIVES = tuple(DriveMode)
+_FAULT_CODES = _FAULTS[1:]
+_REASONS = REJECTION_REASONS + INVALID_COMMAND_REASONS
+_REJ_COL = {r: k for k, r in enumerate(REJECTION_REASONS)}
+_REJ_X = {r: k for k, r in enumerate(INVALID_COMMAND_REASONS)}
+_MODE_F = {int(m): float(m) for m in Mode}  # a float key 1.0 hashes like 1; NaN, ±inf, 1.5 miss (-> NaN)
+_NAN = math.nan
+
+
+class FirmwareBatch:
+    """The firmware of n nodes: state, configuration and counters in arrays (column c = node c), one
+    compiled call per tick (:meth:`step`). ``members``: the per-node :class:`Firmware` views.
+
+    Inputs of a tick go into ``cf``/``ci``/``rej``/``rejx``/``meas`` (layout in ``_firmware_kernel``), either
+    directly (``DeviceBatch.io``) or from dicts and reason strings (:meth:`load_command`,
+    :meth:`load_rejections`); parameter requests are served per node (``Firmware.serve_param``) first.
+    """
+
+    def __init__(
+        self,
+        node_ids: Sequence[int],
+        params: Sequence[FirmwareParams | None],
+        limits: Sequence[ActuatorLimits | None],
+        _members: Sequence[Firmware] | None = None,
+    ) -> None:
+        n = len(node_ids)
+        self.n = n
+        self.F = np.zeros((K.NF, n))
+        self.I = np.zeros((K.NI, n), dtype=np.int64)
+        self.meas = np.zeros((9, n))  # sensors.CHANNELS order
+        self.cf = np.zeros((4, n))
+        self.ci = np.zeros((3, n), dtype=np.int8)
+        self.rej = np.zeros((n, K.NREJ), dtype=np.int64)
+        self.rejx = np.zeros((n, 3), dtype=np.int64)
+        self.emerg = np.zeros((n, K.MAX_EMERG, 2))
+        self.responses: list[list[dict[str, float]]] = [[] for _ in range(n)]
+        self.extra_rejections: list[dict[str, int]] = [{} for _ in range(n)]  # reasons nobody defined
+        self.F[[K.F_PREV_POS, K.F_PREV2_POS, K.F_STUCK_VALUE]] = math.nan
+        self.I[K.I_STATE] = int(DeviceState.BOOT)
+        self.I[K.I_TICK] = -1
+        members = list(_members) if _members is not None else [Firmware.__new__(Firmware) for _ in range(n)]
+        for c, (fw, nid, p, lim) in enumerate(zip(members, node_ids, params, limits, strict=True)):
+            fw._bind(self, c, nid, p, lim)
+        self.members = members
+
+    def step(self, lo: int = 0, hi: int | None = None) -> None:
+        """One tick of nodes lo..hi-1 on the loaded inputs (clears the command latch and rejections)."""
+        K.firmware_step(lo, self.n if hi is None else hi, self.meas, self.cf, self.ci, self.rej, self.rejx,
+                        self.F, self.I, self.emerg)  # fmt: skip
+
+    def load_command(self, c: int, cmd: Mapping[str, float]) -> None:
+        """Latch a decoded Command dict for node ``c``: only the signals the firmware will read for its Mode
+        (a missing or invalid Mode -> NaN, "invalid_mode"; a missing FaultReset -> 0; a missing setpoint ->
+        has_* = 0)."""
+        cf, ci = self.cf, self.ci
+        ci[K.CI_CMD, c] = 1
+        m = _MODE_F.get(cmd.get("Mode"), _NAN)
+        cf[K.CF_MODE, c] = m
+        if m != m:
+            return
+        cf[K.CF_RESET, c] = cmd.get("FaultReset", 0.0)
+        if m == 1.0:
+            sp = cmd.get("SpoolPositionSetpoint")
+            row, has = K.CF_SPOOL, K.CI_HAS_SPOOL
+        elif m == 2.0:
+            sp = cmd.get("CoilCurrentSetpoint")
+            row, has = K.CF_CURRENT, K.CI_HAS_CURRENT
+        else:
+            return
+        if sp is None:
+            ci[has, c] = 0
+        else:
+            ci[has, c] = 1
+            cf[row, c] = sp
+
+    def load_rejections(self, c: int, rejections: Sequence[str]) -> None:
+        """Count this tick's rejection reasons for node ``c`` (an unknown reason is kept by name)."""
+        for reason in rejections:
+            k = _REJ_COL.get(reason)
+            if k is not None:
+                self.rej[c, k] += 1
+                continue
+            k = _REJ_X.get(reason, 2)
+            self.rejx[c, k] += 1
+            if k == 2:
+                extra = self.extra_rejections[c]
+                extra[reason] = extra.get(reason, 0) + 1
+
+
+def _row(k: int, doc: str, conv: type = int) -> property:
+    return property(lambda self: conv(self._I[k, self._c]), doc=doc)
 
 
 class Firmware:
@@ -91,103 +184,135 @@ class Firmware:
     ``drive_mode``/``drive_setpoint`` (for ``Plant.step``), ``emergencies`` (list of {FaultCode, FaultData}),
     ``param_responses`` (list of {ParamIndex, ParamAccess, ParamStatus, ParamValue}), ``tick`` (index of
     the last tick since power-on, from 0: its sensor sample is the one taken at t = tick · TICK_S).
+
+    A view onto column ``c`` of a :class:`FirmwareBatch` (``DeviceBatch`` steps all its nodes in one call);
+    ``Firmware(node_id, params, limits)`` makes a batch of one. The outputs and counters are read-only.
     """
+
+    __slots__ = ("_F", "_I", "_b", "_c", "limits", "node_id", "params", "version")
 
     def __init__(
         self, node_id: int, params: FirmwareParams | None = None, limits: ActuatorLimits | None = None
     ) -> None:
+        FirmwareBatch([node_id], [params], [limits], _members=[self])
+
+    def _bind(
+        self, batch: FirmwareBatch, c: int, node_id: int, params: FirmwareParams | None,
+        limits: ActuatorLimits | None,
+    ) -> None:  # fmt: skip
         self.node_id = int(node_id)
         self.limits = limits if limits is not None else ActuatorLimits()
         self.params = (params if params is not None else FirmwareParams()).resolved(self.limits)
         self.version = firmware_version_number()
-
-        self.state = DeviceState.BOOT
-        self.fault = FaultCode.NONE
-        self.fault_data = 0.0
-        self.tick = -1
-        self.mode = Mode.DISABLED  # mode of the active setpoint (ENABLED only)
-        self.setpoint = 0.0  # clamped setpoint of that mode, SI
-        self.drive_mode = DriveMode.NEUTRAL
-        self.drive_setpoint = 0.0
-        self._en_drive = DriveMode.NEUTRAL  # drive mode while ENABLED, set with self.mode
-        self.emergencies: list[dict[str, float]] = []
-        self.param_responses: list[dict[str, float]] = []
-
-        # command path
-        self._ticks_since_valid = 0
-        self._consecutive_rejections = 0
-        self._prev_fault_reset = False
-
-        # monitors (conditions of this tick; debounce runs; integrators)
-        self._prev_pos = math.nan
-        self._prev2_pos = math.nan
-        self._vel = 0.0
-        self._i = 0.0
-        self._p_sup = 0.0
-        self._stuck_run = 0
-        self._stuck_value = math.nan
-        self._sensor_cond = 0  # SensorCheck or 0
-        self._op_run = 0
-        self._op_cond = 0  # Direction or 0
-        self._p_peak = 0.0
-        self._supply_run = 0
-        self._supply_cond = False
-        self._supply_low = False
-        self._i2t = 0.0
-        self._es_run = 0
-        self._es_now = 0
-        self._sl_run = 0
-        self._sl_now = 0
-
-        # counters
-        self.rejections: dict[str, int] = dict.fromkeys(REJECTION_REASONS + INVALID_COMMAND_REASONS, 0)
-        self.valid_commands = 0
-        self.ignored_commands = 0  # valid commands that arrived during BOOT
-        self.clamped_setpoints = 0
-        self.watchdog_trips = 0
-        self.faults_raised: dict[FaultCode, int] = dict.fromkeys(FaultCode, 0)
-        del self.faults_raised[FaultCode.NONE]
-        self.fault_resets = 0
-        self.fault_resets_refused = 0
-        self.param_writes_refused_enabled = 0  # guarded writes answered WRONG_STATE
-
+        self._b, self._c, self._F, self._I = batch, c, batch.F, batch.I
         self._apply_config()
+
+    # ------------------------------------------------------------------ outputs of the last tick
+    @property
+    def state(self) -> DeviceState:
+        return _STATES[self._I[K.I_STATE, self._c]]
+
+    @property
+    def fault(self) -> FaultCode:
+        return _FAULTS[self._I[K.I_FAULT, self._c]]
+
+    @property
+    def mode(self) -> Mode:
+        """Mode of the active setpoint (ENABLED only)."""
+        return _MODES[self._I[K.I_MODE, self._c]]
+
+    @property
+    def drive_mode(self) -> DriveMode:
+        return _DRIVES[self._I[K.I_DRIVE, self._c]]
+
+    @property
+    def fault_data(self) -> float:
+        return float(self._F[K.F_FAULT_DATA, self._c])
+
+    @property
+    def setpoint(self) -> float:
+        """Clamped setpoint of ``mode``, SI."""
+        return float(self._F[K.F_SETPOINT, self._c])
+
+    @property
+    def drive_setpoint(self) -> float:
+        return float(self._F[K.F_DRIVE_SP, self._c])
+
+    @property
+    def emergencies(self) -> list[dict[str, float]]:
+        c = self._c
+        k = self._I[K.I_N_EMERG, c]
+        return [{"FaultCode": int(code), "FaultData": data} for code, data in self._b.emerg[c, :k].tolist()]
+
+    @property
+    def param_responses(self) -> list[dict[str, float]]:
+        return self._b.responses[self._c]
+
+    @property
+    def rejections(self) -> dict[str, int]:
+        """Rejected commands by reason (a copy)."""
+        rows = self._I[K.I_REJ : K.I_REJ + len(_REASONS), self._c].tolist()
+        counts = dict(zip(_REASONS, rows, strict=True))
+        extra = self._b.extra_rejections[self._c]
+        if extra:
+            for reason, n in extra.items():
+                counts[reason] = counts.get(reason, 0) + n
+        return counts
+
+    @property
+    def faults_raised(self) -> dict[FaultCode, int]:
+        """Faults raised by code (a copy)."""
+        rows = self._I[K.I_FAULTS : K.I_FAULTS + len(_FAULT_CODES), self._c].tolist()
+        return dict(zip(_FAULT_CODES, rows, strict=True))
+
+    tick = _row(K.I_TICK, "index of the last tick since power-on (-1 before the first)")
+    valid_commands = _row(K.I_VALID, "valid commands applied")
+    ignored_commands = _row(K.I_IGNORED, "valid commands that arrived during BOOT")
+    clamped_setpoints = _row(K.I_CLAMPED, "setpoints clamped to ±x_max / ±i_max")
+    watchdog_trips = _row(K.I_WD_TRIPS, "COMMAND_TIMEOUT faults")
+    fault_resets = _row(K.I_RESETS, "faults cleared by a reset")
+    fault_resets_refused = _row(K.I_RESETS_REFUSED, "reset edges refused (cause active or Mode not DISABLED)")
+    param_writes_refused_enabled = _row(K.I_PARAM_REFUSED, "guarded writes answered WRONG_STATE")
 
     # ------------------------------------------------------------------ configuration
     def _apply_config(self) -> None:
-        """Cache the per-tick thresholds derived from params and limits (after init and every write)."""
+        """Write the per-tick thresholds derived from params and limits (after init and every write)."""
         p, lim = self.params, self.limits
-        self._wd_ticks = max(1, round(p.watchdog_timeout / TICK_S))
-        self._k = int(p.e2e_max_consecutive_errors)
-        self._pos_lo = lim.y_min - p.position_range_margin
-        self._pos_hi = lim.y_max + p.position_range_margin
-        self._jump = p.max_position_accel * TICK_S * TICK_S
-        self._vmax = p.max_velocity
-        self._p_lo = lim.p_sensor_min - p.pressure_range_margin
-        self._p_hi = lim.p_sensor_max - p.pressure_range_margin  # a saturated transducer reads its full scale
-        self._e_hi = 1.5 * lim.e_max
-        self._x_hi = 1.5 * lim.x_max
-        self._i_hi = 1.5 * lim.i_max
-        self._stuck_e = p.stuck_eccentricity_fraction * lim.e_max
-        self._move_e = 0.05 * lim.e_max
-        self._p_limit = p.pressure_limit
-        self._p_reset = p.pressure_reset_fraction * p.pressure_limit
-        self._supply_thr = p.supply_loss_fraction * lim.p_supply_nominal
+        FV, IV, c = self._F, self._I, self._c
+        IV[K.I_WD, c] = max(1, round(p.watchdog_timeout / TICK_S))
+        IV[K.I_K, c] = int(p.e2e_max_consecutive_errors)
+        FV[K.F_POS_LO, c] = lim.y_min - p.position_range_margin
+        FV[K.F_POS_HI, c] = lim.y_max + p.position_range_margin
+        FV[K.F_JUMP, c] = p.max_position_accel * TICK_S * TICK_S
+        FV[K.F_VMAX, c] = p.max_velocity
+        FV[K.F_P_LO, c] = lim.p_sensor_min - p.pressure_range_margin
+        FV[K.F_P_HI, c] = lim.p_sensor_max - p.pressure_range_margin  # saturated: full scale
+        FV[K.F_E_HI, c] = 1.5 * lim.e_max
+        FV[K.F_X_HI, c] = 1.5 * lim.x_max
+        FV[K.F_I_HI, c] = 1.5 * lim.i_max
+        FV[K.F_STUCK_E, c] = p.stuck_eccentricity_fraction * lim.e_max
+        FV[K.F_MOVE_E, c] = 0.05 * lim.e_max
+        FV[K.F_P_LIMIT, c] = p.pressure_limit
+        FV[K.F_P_RESET, c] = p.pressure_reset_fraction * p.pressure_limit
+        FV[K.F_SUPPLY_THR, c] = p.supply_loss_fraction * lim.p_supply_nominal
         ilim2 = p.coil_current_limit**2
-        self._ilim2_dt = ilim2 * TICK_S
-        self._i2t_cap = 3.0 * ilim2 * p.i2t_overload_time
-        self._i2t_reset = p.i2t_reset_fraction * self._i2t_cap
-        self._es_lo = lim.y_min + p.end_stop_zone
-        self._es_hi = lim.y_max - p.end_stop_zone
-        self._es_v = p.end_stop_speed_max
-        self._sl_lo = p.position_soft_limit_min
-        self._sl_hi = p.position_soft_limit_max
-        self._eps = p.limit_velocity_epsilon
-        self._stuck_n = p.stuck_ticks
-        self._op_n = p.pressure_debounce_ticks
-        self._sup_n = p.supply_debounce_ticks
-        self._lim_n = p.limit_debounce_ticks
-        self._boot_n = p.boot_ticks
+        i2t_cap = 3.0 * ilim2 * p.i2t_overload_time
+        FV[K.F_ILIM2_DT, c] = ilim2 * TICK_S
+        FV[K.F_I2T_CAP, c] = i2t_cap
+        FV[K.F_I2T_RESET, c] = p.i2t_reset_fraction * i2t_cap
+        FV[K.F_ES_LO, c] = lim.y_min + p.end_stop_zone
+        FV[K.F_ES_HI, c] = lim.y_max - p.end_stop_zone
+        FV[K.F_ES_V, c] = p.end_stop_speed_max
+        FV[K.F_SL_LO, c] = p.position_soft_limit_min
+        FV[K.F_SL_HI, c] = p.position_soft_limit_max
+        FV[K.F_EPS, c] = p.limit_velocity_epsilon
+        FV[K.F_X_MAX, c] = lim.x_max
+        FV[K.F_I_MAX, c] = lim.i_max
+        IV[K.I_STUCK_N, c] = p.stuck_ticks
+        IV[K.I_OP_N, c] = p.pressure_debounce_ticks
+        IV[K.I_SUP_N, c] = p.supply_debounce_ticks
+        IV[K.I_LIM_N, c] = p.limit_debounce_ticks
+        IV[K.I_BOOT_N, c] = p.boot_ticks
 
     def param_value(self, index: int) -> float:
         """Current value of a parameter in its wire unit (KeyError for an unknown index)."""
@@ -221,9 +346,9 @@ class Firmware:
                 status = ParamStatus.READ_ONLY
             elif not spec.check(req.value, self.limits) or not self._consistent(spec.index, req.value):
                 status = ParamStatus.OUT_OF_RANGE
-            elif spec.guarded and self.state is _ENABLED:
+            elif spec.guarded and self._I[K.I_STATE, self._c] == DeviceState.ENABLED:
                 status = ParamStatus.WRONG_STATE
-                self.param_writes_refused_enabled += 1
+                self._I[K.I_PARAM_REFUSED, self._c] += 1
             else:
                 setattr(self.params, spec.attr, spec.to_si(req.value))
                 self._apply_config()
@@ -255,263 +380,39 @@ class Firmware:
         coil_current: float,
         supply_pressure: float,
     ) -> None:
-        """Run one device tick on this tick's inputs and the sensor readings sampled at its start (SI)."""
-        self.tick += 1
-        self.emergencies = []
-        self.param_responses = [self.serve_param(r) for r in param_requests] if param_requests else []
-        self._monitor(
-            position, velocity, p_a, p_b, spool_position, eccentricity, coil_current, supply_pressure
-        )
-
-        if self.state is _BOOT:
-            if self.tick >= self._boot_n:
-                self.state = _DISABLED
-            else:
-                self._count_rejections(rejections, arm=False)
-                if command is not None:
-                    self.ignored_commands += 1
-                self.drive_mode = _NEUTRAL
-                self.drive_setpoint = 0.0
-                return
-
+        """Run one device tick of this node alone on this tick's inputs and the sensor readings sampled at
+        its start (SI). Parameter requests first, then the compiled step (``_firmware_kernel``)."""
+        b, c = self._b, self._c
+        b.responses[c] = [self.serve_param(r) for r in param_requests] if param_requests else []
+        m = b.meas
+        m[0, c], m[1, c], m[2, c], m[3, c] = position, velocity, p_a, p_b
+        m[4, c], m[5, c], m[6, c], m[7, c] = spool_position, eccentricity, coil_current, supply_pressure
+        if command is not None:
+            b.load_command(c, command)
         if rejections:
-            self._count_rejections(rejections, arm=True)
-        if command is not None and self._apply_command(command):
-            self._ticks_since_valid = 0
-        else:
-            self._ticks_since_valid += 1
-            if self.state is _ENABLED and self._ticks_since_valid >= self._wd_ticks:
-                self.watchdog_trips += 1
-                self._raise(FaultCode.COMMAND_TIMEOUT, self._ticks_since_valid * TICK_S)
-
-        if self.state is not _FAULT:
-            self._raise_monitored()
-
-        if self.state is _ENABLED:
-            self.drive_mode = self._en_drive
-            self.drive_setpoint = self.setpoint
-        else:
-            self.drive_mode = _NEUTRAL
-            self.drive_setpoint = 0.0
-
-    # ------------------------------------------------------------------ command path
-    def _count_rejections(self, rejections: Sequence[str], arm: bool) -> None:
-        counts = self.rejections
-        for reason in rejections:
-            counts[reason] = counts.get(reason, 0) + 1
-        if not arm or not rejections:
-            return
-        self._consecutive_rejections += len(rejections)
-        if self._consecutive_rejections >= self._k and self.state in _ACTIVE:
-            self._raise(FaultCode.E2E_ERRORS, float(self._consecutive_rejections))
-
-    def _apply_command(self, cmd: Mapping[str, float]) -> bool:
-        """Apply a decoded Command; False if its content is unusable (then it does not feed the watchdog)."""
-        mode = _MODE_OF.get(cmd.get("Mode"))
-        if mode is None:
-            return self._invalid("invalid_mode", InvalidCommand.MODE)
-        raw_reset = cmd.get("FaultReset", 0.0)
-        if not math.isfinite(raw_reset):
-            return self._invalid("invalid_mode", InvalidCommand.FAULT_RESET)
-        setpoint = 0.0
-        if mode is not Mode.DISABLED:
-            if mode is Mode.SPOOL_POSITION:
-                sp, lim = cmd.get("SpoolPositionSetpoint"), self.limits.x_max
-            else:
-                sp, lim = cmd.get("CoilCurrentSetpoint"), self.limits.i_max
-            if sp is None:
-                return self._invalid("invalid_setpoint", InvalidCommand.SETPOINT_MISSING)
-            if not math.isfinite(sp):
-                return self._invalid("invalid_setpoint", InvalidCommand.SETPOINT_NOT_FINITE)
-            if sp > lim:
-                sp = lim
-                self.clamped_setpoints += 1
-            elif sp < -lim:
-                sp = -lim
-                self.clamped_setpoints += 1
-            setpoint = float(sp)
-
-        self.valid_commands += 1
-        self._consecutive_rejections = 0
-        reset = raw_reset >= 0.5
-        edge = reset and not self._prev_fault_reset
-        self._prev_fault_reset = reset
-
-        if self.state is _FAULT:
-            if edge:
-                if mode is Mode.DISABLED and not self.cause_active():
-                    self._clear_fault()
-                else:
-                    self.fault_resets_refused += 1
-        elif mode is Mode.DISABLED:
-            self.state = _DISABLED
-            self.mode = mode
-            self.setpoint = 0.0
-        else:
-            self.state = _ENABLED
-            if mode is not self.mode:
-                self.mode = mode
-                self._en_drive = _DRIVE_OF[mode]
-            self.setpoint = setpoint
-        return True
-
-    def _invalid(self, reason: str, detail: InvalidCommand) -> bool:
-        self.rejections[reason] += 1
-        if self.state in _ACTIVE:
-            self._raise(FaultCode.INVALID_SETPOINT, float(detail))
-        return False
-
-    # ------------------------------------------------------------------ faults
-    def _raise(self, code: FaultCode, data: float) -> None:
-        self.state = _FAULT
-        self.fault = code
-        self.fault_data = data
-        self.mode = Mode.DISABLED
-        self._en_drive = _NEUTRAL
-        self.setpoint = 0.0
-        self.faults_raised[code] += 1
-        self.emergencies.append({"FaultCode": int(code), "FaultData": data})
-
-    def _clear_fault(self) -> None:
-        cleared = self.fault
-        self.state = _DISABLED
-        self.fault = FaultCode.NONE
-        self.fault_data = 0.0
-        self.fault_resets += 1
-        self.emergencies.append({"FaultCode": int(FaultCode.NONE), "FaultData": float(cleared)})
+            b.load_rejections(c, rejections)
+        b.step(c, c + 1)
 
     def cause_active(self) -> bool:
         """Is the cause of the active fault still present (measured this tick)? Decides a fault reset."""
-        code = self.fault
-        if code == FaultCode.SENSOR_IMPLAUSIBLE:
-            # a jump is an event: it is gone once the readings are consistent again; stuck needs a new value
-            return self._sensor_cond != 0 or not math.isnan(self._stuck_value)
-        if code == FaultCode.OVER_PRESSURE:
-            return not self._p_peak < self._p_reset
-        if code == FaultCode.SUPPLY_PRESSURE_LOSS:
-            return self._supply_low
-        if code == FaultCode.COIL_OVERCURRENT:
-            return self._i2t > self._i2t_reset
-        if code == FaultCode.END_STOP_SPEED:
-            return self._es_now != 0
-        if code == FaultCode.POSITION_LIMIT:
-            return self._sl_now != 0
-        # COMMAND_TIMEOUT, E2E_ERRORS, INVALID_SETPOINT: the reset command itself is valid and fresh
-        return False
-
-    def _raise_monitored(self) -> None:
-        """Raise the first active monitored fault, most fundamental first (bad data invalidates the rest)."""
-        state = self.state
-        if self._sensor_cond:
-            self._raise(FaultCode.SENSOR_IMPLAUSIBLE, float(self._sensor_cond))
-        elif self._supply_cond:
-            self._raise(FaultCode.SUPPLY_PRESSURE_LOSS, self._p_sup)
-        elif self._op_cond:
-            self._raise(FaultCode.OVER_PRESSURE, self._p_peak)
-        elif self._i2t > self._i2t_cap:
-            self._raise(FaultCode.COIL_OVERCURRENT, self._i)
-        elif state is _ENABLED:
-            if self._es_run >= self._lim_n:
-                self._raise(FaultCode.END_STOP_SPEED, self._vel)
-            elif self._sl_run >= self._lim_n:
-                self._raise(FaultCode.POSITION_LIMIT, self._prev_pos)
-
-    def _monitor(
-        self, pos: float, vel: float, p_a: float, p_b: float, spool: float, ecc: float, i: float, p_sup: float
-    ) -> None:
-        """Evaluate every monitor on this tick's readings (conditions only; raising depends on the state)."""
-        # sensor plausibility; comparisons are written so that NaN fails them
-        prev, prev2 = self._prev_pos, self._prev2_pos
-        self._prev_pos, self._prev2_pos = pos, prev
-        self._vel = vel
-        self._i = i
-        self._p_sup = p_sup
-        if pos == prev and abs(ecc) > self._stuck_e:
-            self._stuck_run += 1
-            if self._stuck_run >= self._stuck_n:
-                self._stuck_value = pos
-        else:
-            self._stuck_run = 0
-            if pos != self._stuck_value:
-                self._stuck_value = math.nan
-        if not self._pos_lo <= pos <= self._pos_hi:
-            cond = SensorCheck.POSITION_RANGE
-        elif abs(pos - 2.0 * prev + prev2) > self._jump:  # acceleration, not speed: runaways are real
-            cond = SensorCheck.POSITION_JUMP
-        elif self._stuck_run >= self._stuck_n:
-            cond = SensorCheck.POSITION_STUCK
-        elif not abs(vel) <= self._vmax:
-            cond = SensorCheck.VELOCITY_RANGE
-        elif not self._p_lo <= p_a < self._p_hi:
-            cond = SensorCheck.PRESSURE_A_RANGE
-        elif not self._p_lo <= p_b < self._p_hi:
-            cond = SensorCheck.PRESSURE_B_RANGE
-        elif not self._p_lo <= p_sup < self._p_hi:
-            cond = SensorCheck.SUPPLY_PRESSURE_RANGE
-        elif not abs(ecc) <= self._e_hi:
-            cond = SensorCheck.ECCENTRICITY_RANGE
-        elif not abs(spool) <= self._x_hi:
-            cond = SensorCheck.SPOOL_POSITION_RANGE
-        elif not abs(i) <= self._i_hi:
-            cond = SensorCheck.COIL_CURRENT_RANGE
-        else:
-            cond = 0
-        self._sensor_cond = cond
-
-        # over-pressure on either chamber, debounced
-        peak = p_a if p_a > p_b else p_b
-        self._p_peak = peak
-        if peak > self._p_limit:
-            self._op_run += 1
-            if self._op_run >= self._op_n:
-                self._op_cond = Direction.A_OR_MIN if p_a >= p_b else Direction.B_OR_MAX
-        else:
-            self._op_run = 0
-            self._op_cond = 0
-
-        # supply-pressure loss, debounced
-        self._supply_low = low = p_sup < self._supply_thr
-        self._supply_run = self._supply_run + 1 if low else 0
-        self._supply_cond = self._supply_run >= self._sup_n
-
-        # coil I²t: ∫(i² − I_lim²) dt, floored at 0 (the coil cools at the rate it would heat at I_lim)
-        if i == i:
-            acc = self._i2t + i * i * TICK_S - self._ilim2_dt
-            self._i2t = acc if acc > 0.0 else 0.0
-
-        # end-stop approach at speed, and soft limits with outward motion (velocity or pump delivery)
-        if pos < self._es_lo and vel < -self._es_v:
-            self._es_now = Direction.A_OR_MIN
-        elif pos > self._es_hi and vel > self._es_v:
-            self._es_now = Direction.B_OR_MAX
-        else:
-            self._es_now = 0
-        self._es_run = self._es_run + 1 if self._es_now else 0
-
-        eps, move_e = self._eps, self._move_e
-        if pos < self._sl_lo and (vel < -eps or ecc < -move_e):
-            self._sl_now = Direction.A_OR_MIN
-        elif pos > self._sl_hi and (vel > eps or ecc > move_e):
-            self._sl_now = Direction.B_OR_MAX
-        else:
-            self._sl_now = 0
-        self._sl_run = self._sl_run + 1 if self._sl_now else 0
+        return bool(K.cause_active(self._F, self._I, self._c))
 
     # ------------------------------------------------------------------ introspection
     def counters(self) -> dict[str, object]:
         """Snapshot of the event counters (copies)."""
+        IV, FV, c = self._I, self._F, self._c
         return {
-            "rejections": dict(self.rejections),
-            "valid_commands": self.valid_commands,
-            "ignored_commands": self.ignored_commands,
-            "clamped_setpoints": self.clamped_setpoints,
-            "watchdog_trips": self.watchdog_trips,
-            "faults_raised": {c.name: n for c, n in self.faults_raised.items()},
-            "fault_resets": self.fault_resets,
-            "fault_resets_refused": self.fault_resets_refused,
-            "param_writes_refused_enabled": self.param_writes_refused_enabled,
-            "consecutive_rejections": self._consecutive_rejections,
-            "ticks_since_valid_command": self._ticks_since_valid,
-            "i2t": self._i2t,
-            "i2t_capacity": self._i2t_cap,
+            "rejections": self.rejections,
+            "valid_commands": int(IV[K.I_VALID, c]),
+            "ignored_commands": int(IV[K.I_IGNORED, c]),
+            "clamped_setpoints": int(IV[K.I_CLAMPED, c]),
+            "watchdog_trips": int(IV[K.I_WD_TRIPS, c]),
+            "faults_raised": {code.name: n for code, n in self.faults_raised.items()},
+            "fault_resets": int(IV[K.I_RESETS, c]),
+            "fault_resets_refused": int(IV[K.I_RESETS_REFUSED, c]),
+            "param_writes_refused_enabled": int(IV[K.I_PARAM_REFUSED, c]),
+            "consecutive_rejections": int(IV[K.I_CONS, c]),
+            "ticks_since_valid_command": int(IV[K.I_TSV, c]),
+            "i2t": float(FV[K.F_I2T, c]),
+            "i2t_capacity": float(FV[K.F_I2T_CAP, c]),
         }
