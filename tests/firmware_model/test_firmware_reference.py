@@ -100,7 +100,7 @@ REQUESTS = st.builds(
     value=WIRE_VALUES,
 )
 KINDS = ("healthy", "healthy", "hold", "nan", "pos_out", "jump", "stuck", "over_p", "supply", "current",
-         "end_stop", "soft_limit", "random")  # fmt: skip
+         "end_stop", "soft_limit", "random", "edge", "edge")  # fmt: skip
 ANY = st.floats(allow_nan=True, allow_infinity=True)
 SEGMENT = st.tuples(st.sampled_from(KINDS), st.integers(1, 8), st.integers(0, 7), st.booleans(),
                     st.lists(ANY, min_size=8, max_size=8))  # fmt: skip
@@ -116,6 +116,20 @@ FW_PARAMS = st.builds(
     i2t_overload_time=st.sampled_from([0.002, 0.005, 0.5]),
 )
 HEALTHY = [0.05, 0.0, 2e5, 0.5e5, 0.0, 0.0, 0.0, LIM.p_supply_nominal]
+_P = FirmwareParams().resolved(LIM)
+#: readings exactly at a monitor's threshold (default parameters), per channel: the comparisons' boundaries
+EDGES = (
+    (LIM.y_min - _P.position_range_margin, LIM.y_max + _P.position_range_margin, _P.position_soft_limit_min,
+     _P.position_soft_limit_max, LIM.y_min + _P.end_stop_zone, LIM.y_max - _P.end_stop_zone, -0.0),
+    (_P.max_velocity, -_P.max_velocity, _P.limit_velocity_epsilon, -_P.end_stop_speed_max, 1.0, -1.0),
+    (_P.pressure_limit, _P.pressure_reset_fraction * _P.pressure_limit,
+     LIM.p_sensor_min - _P.pressure_range_margin, LIM.p_sensor_max - _P.pressure_range_margin),
+    (_P.pressure_limit, _P.pressure_reset_fraction * _P.pressure_limit, 0.5e5, 2e5),
+    (1.5 * LIM.x_max, -1.5 * LIM.x_max),
+    (_P.stuck_eccentricity_fraction * LIM.e_max, -1.5 * LIM.e_max, 0.05 * LIM.e_max, -0.05 * LIM.e_max),
+    (1.5 * LIM.i_max, _P.coil_current_limit, -2.0 * _P.coil_current_limit),
+    (_P.supply_loss_fraction * LIM.p_supply_nominal, LIM.p_sensor_max - _P.pressure_range_margin),
+)
 
 
 def readings(kind: str, ch: int, flag: bool, rnd: list[float], prev: list[float]) -> list[float]:
@@ -129,8 +143,8 @@ def readings(kind: str, ch: int, flag: bool, rnd: list[float], prev: list[float]
         r[0] = LIM.y_max + 0.01 if flag else LIM.y_min - 0.01
     elif kind == "jump":
         r[0] = prev[0] + (0.01 if flag else -0.003)
-    elif kind == "stuck":
-        r[0], r[5] = prev[0], 0.8 * LIM.e_max * (1 if flag else -1)
+    elif kind == "stuck":  # 0.5 E_max: exactly the stuck monitor's threshold
+        r[0], r[5] = prev[0], (0.8, 0.5, 0.3)[ch % 3] * LIM.e_max * (1 if flag else -1)
     elif kind == "over_p":
         r[2 if flag else 3] = 45e5
     elif kind == "supply":
@@ -141,6 +155,9 @@ def readings(kind: str, ch: int, flag: bool, rnd: list[float], prev: list[float]
         r[0], r[1] = (0.005, -1.0) if flag else (0.095, 1.0)
     elif kind == "soft_limit":
         r[0], r[1], r[5] = (0.003, -0.01, 0.0) if flag else (0.097, 0.0, 0.1 * LIM.e_max)
+    elif kind == "edge":  # a threshold on one channel, the others as in the last tick (runs stay runs)
+        r = list(prev)
+        r[ch] = EDGES[ch][int(abs(rnd[0]) if math.isfinite(rnd[0]) else 0) % len(EDGES[ch])]
     elif kind == "random":
         r = [x if ch % 2 else r[k] + 1e-3 * (x if math.isfinite(x) else 1.0) for k, x in enumerate(rnd)]
     return r
@@ -323,3 +340,38 @@ def test_device_tick_and_tick_io_equal_the_former_tick_loop(fwp, ticks, bias):
         assert not io.cmd.any() and not io.rej.any()  # cleared by the tick
     assert same(new.plant._st.tolist(), old.plant._st.tolist())
     assert same(arr.plant._st.tolist(), old.plant._st.tolist())
+
+
+def test_fault_reset_decisions_on_odd_readings_equal_the_reference():
+    """Every fault, then a reset command on a reading that is NaN, ±inf or at a threshold in each channel:
+    the decision (cleared or refused, what is raised next) is the reference's."""
+    p = FirmwareParams(boot_ticks=0, stuck_ticks=2, i2t_overload_time=0.002, e2e_max_consecutive_errors=2)
+    spool = {"Mode": 1.0, "FaultReset": 0.0, "SpoolPositionSetpoint": 1e-4}
+    off, reset = {"Mode": 0.0, "FaultReset": 0.0}, {"Mode": 0.0, "FaultReset": 1.0}
+    runs = 0
+    for kind, cmd, rej in [("healthy", None, ["crc"] * 2), ("healthy", {"Mode": NAN}, []),
+                           ("healthy", None, []), ("over_p", spool, []), ("supply", spool, []),
+                           ("current", spool, []), ("pos_out", spool, []), ("end_stop", spool, []),
+                           ("soft_limit", spool, []), ("stuck", spool, [])]:  # fmt: skip
+        for ch in range(8):
+            for value in (NAN, INF, -INF, *EDGES[ch]):
+                new = Firmware(1, dataclasses.replace(p), LIM)
+                old = ref.Firmware(1, dataclasses.replace(p), LIM)
+                prev = list(HEALTHY)
+                for t in range(30):
+                    r = readings(kind, 0, True, [0.0] * 8, prev)
+                    prev = r
+                    c = spool if t < 2 else cmd
+                    for fw in (new, old):
+                        fw.step(c, rej if t >= 2 else [], [], *r)
+                    if new.state == 3:
+                        break
+                assert_same(new, old, f"{kind}: to the fault")
+                r = list(prev)
+                r[ch] = value
+                for k, c in enumerate((off, reset, off, reset, off)):
+                    for fw in (new, old):
+                        fw.step(c, [], [], *r)
+                    assert_same(new, old, f"{kind}: reset {k} with reading {ch} = {value}")
+                runs += 1
+    assert runs > 300
