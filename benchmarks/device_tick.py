@@ -12,8 +12,11 @@ machine do not count; only ratios from one run are comparable across runs):
 
 - ``tick_us``: ``DeviceBatch.tick`` as the emulator calls it (inputs -> outputs, plant advanced);
 - ``plant_us``: ``Plant.step`` with the arrays the device passes; ``sensors_us``: ``Sensors.measure`` of a
-  fresh ``plant.state`` (snapshot included); ``firmware_us``: ``Firmware.step`` of every node on fixed
-  readings; ``glue_us`` = tick − plant − sensors − firmware (input checks, output dicts, conversions);
+  fresh ``plant.state`` (snapshot included); ``firmware_us``: the firmware of every node on fixed readings
+  (a tree with ``DeviceBatch.io``: one compiled batch step after latching the command; an older tree:
+  ``Firmware.step`` of every node); ``glue_us`` = tick − plant − sensors − firmware (input checks, output
+  dicts, conversions); ``tick_io_us``: ``DeviceBatch.tick_io`` with the command latched in ``io`` (the
+  emulator's array path; NaN for a tree without it);
 - ``codec_device_us``: what the device side of the emulator does with the codec per tick — ``decode_si`` of
   each node's Command (CRC + alive counter) and ``encode_si`` of its Feedback (every tick), Diagnostics
   (1 in 10) and Heartbeat (1 in 100), amortised; ``codec_host_us``: the controller's side (``encode_si``
@@ -40,8 +43,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FIGURES = ("tick_us", "plant_us", "sensors_us", "firmware_us", "glue_us", "codec_device_us", "codec_host_us",
-           "total_us")  # fmt: skip
+FIGURES = ("tick_us", "plant_us", "sensors_us", "firmware_us", "glue_us", "tick_io_us", "codec_device_us",
+           "codec_host_us", "total_us")  # fmt: skip
 
 
 def _timed(fn, ticks: int, repeat: int) -> float:
@@ -106,12 +109,32 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
     cmd = {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": 2e-5}
     rd = (0.05, 1e-3, 2e5, 1e5, 2e-5, 2e-5, 0.01, 5e5)
 
-    def firmware() -> None:
-        for fw in fws:
-            fw.step(cmd, (), (), *rd)
+    if hasattr(dev, "io"):  # the compiled batch: what tick_io runs for the firmware
+        fwb = dev._fwb
+        fwb.meas[:8] = np.array(rd)[:, None]
+        latch = dev.io.cmd
+
+        def firmware() -> None:
+            latch[:] = 1
+            fwb.step()
+    else:
+
+        def firmware() -> None:
+            for fw in fws:
+                fw.step(cmd, (), (), *rd)
 
     out["firmware_us"] = _timed(firmware, ticks, repeat)
     out["glue_us"] = out["tick_us"] - out["plant_us"] - out["sensors_us"] - out["firmware_us"]
+    out["tick_io_us"] = math.nan
+    if hasattr(dev, "io"):
+        io = dev.io
+        io.mode[:], io.reset[:], io.spool[:], io.has_spool[:] = 1.0, 0.0, 2e-5, 1
+
+        def tick_io() -> None:
+            io.cmd[:] = 1
+            dev.tick_io()
+
+        out["tick_io_us"] = _timed(tick_io, ticks, repeat)
 
     # codec: the frames of one tick, device side (emulator) and host side (controller)
     codec = Codec()
