@@ -1,4 +1,8 @@
-"""The firmware of one IEHA node: state machine, watchdog, E2E accounting, limits, faults, parameter access.
+"""REFERENCE (test helper, not a package module): ``firmware_model/firmware.py`` as of 7cfebfd, the plain
+Python implementation before the firmware became one compiled batch step (``_firmware_kernel.py``).
+``test_firmware_reference.py`` checks the compiled firmware against it bit for bit; keep it unchanged.
+
+The firmware of one IEHA node: state machine, watchdog, E2E accounting, limits, faults, parameter access.
 
 One :meth:`Firmware.step` per device tick (1 ms). It sees only what a real controller board sees: the decoded
 command of this tick (signal values in SI), the reasons why other Command frames were rejected, parameter
