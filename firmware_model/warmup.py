@@ -4,10 +4,11 @@ Why: the kernels are ``@njit(cache=True)`` and numba compiles lazily, per functi
 signature, on first call. A realtime loop that makes the first call waits seconds to a minute (on a cold
 cache, a loaded machine) inside its first tick; the controller on the other end sees no answer. So every
 process that runs the model calls :func:`warmup` before its loop: it runs the code paths the loops use —
-``DeviceBatch.tick`` (plant step + sensors), ``Plant.step(record=True)``, ``Sensors.measure`` of a
-read-only snapshot and of a plain state object — on a throw-away single actuator, which makes numba
-compile or load every signature they need (21 cache index files: the 5 kernels and the 16 component
-functions they inline). A warm cache makes this a load of ~1 s; nothing here touches the caller's devices.
+``DeviceBatch.tick`` (plant step + sensors + firmware), ``Plant.step(record=True)``, ``Sensors.measure`` of
+a read-only snapshot and of a plain state object — on a throw-away single actuator, which makes numba
+compile or load every signature they need (29 cache index files: the 5 plant/sensor kernels and the 16
+component functions they inline, the firmware step and its 7 helpers). A warm cache makes this a load of
+~1 s; nothing here touches the caller's devices.
 
 Pure apart from numba's own cache files: no wall clock, no I/O of ours, fixed inputs.
 """
@@ -19,6 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 _MODULES = (
+    "firmware_model._firmware_kernel",
     "firmware_model._kernel",
     "firmware_model.carriage",
     "firmware_model.coil",

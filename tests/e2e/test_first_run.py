@@ -35,7 +35,7 @@ def test_demo_succeeds_with_an_empty_numba_cache(tmp_path):
         env=env,
     )
     assert "compiling the model kernels" in p.stdout  # the cache really was cold
-    assert len(list(cache.rglob("*.nbi"))) == 21  # every kernel compiled (and cached) up front
+    assert len(list(cache.rglob("*.nbi"))) == 29  # every kernel of warmup._MODULES cached up front
     # never an error (exit 1: "no feedback", a FAULT, a missing file) on the first run
     assert p.returncode in (0, demo.EXIT_NOT_REPRESENTATIVE), p.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())

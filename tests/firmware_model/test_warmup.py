@@ -12,12 +12,14 @@ def _signatures() -> dict[str, int]:
 def test_warmup_covers_every_kernel_signature_the_runtime_uses():
     W.warmup()
     names = set(W.dispatchers())
-    # the 5 kernels and the 16 component functions they inline: one cache index file each
-    assert len(names) == 21 and {"_kernel.step_kernel", "sensors._measure_kernel"} <= names
+    # the 5 kernels and the 16 component functions they inline, the firmware step and its 7 helpers: one
+    # cache index file each
+    assert len(names) == 29 and {"_kernel.step_kernel", "sensors._measure_kernel"} <= names
     before = _signatures()
     # the entry points called from Python have their signatures now; the component functions they inline
     # have one only after a compile (a kernel loaded from the cache brings its callees' code with it)
-    entry = ("_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel")
+    entry = ("_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel",
+             "_firmware_kernel.firmware_step")
     assert all(before[k] >= 1 for k in entry) and before["sensors._measure_kernel"] == 3
 
     from emulator.api import Emulator
