@@ -8,14 +8,16 @@ alone, which is what the firmware path should cost little more than.
 Every node gets a valid SPOOL_POSITION command every tick on healthy fixed readings after the boot, so the
 firmware runs its full path (monitors, command, watchdog) and stays ENABLED. Figures are medians over
 ``--repeat`` runs of ``--ticks`` ticks in this thread's CPU time (``time.thread_time``; the machine is shared,
-compare the ratios of one run):
+compare the ratios of one run; the measurements take turns run by run):
 
 - ``python_fw_us``: ``reference_firmware.Firmware.step`` of every node (the former per-node path);
 - ``compiled_fw_us``: the emulator's path through the arrays: latch the command (``io.cmd[:] = 1``; the
   signal values stay from the tick before) and one ``FirmwareBatch.step()`` for all nodes;
 - ``compiled_view_us``: ``Firmware.step`` of every node through its view (the standalone per-node API);
-- ``plant_us``: ``Plant.step_arrays`` alone; ``sensors_us``: ``Sensors.measure_into`` alone;
-- ``tick_io_us``: ``DeviceBatch.tick_io`` (sensors + firmware + plant) with the command latched as above;
+- ``plant_us``: ``Plant.step_arrays`` alone (its own plant, the same setpoints as the device's: a slow
+  ±0.05 mm sine); ``sensors_us``: ``Sensors.measure_into`` alone;
+- ``tick_io_us``: ``DeviceBatch.tick_io`` (sensors + firmware + plant) with the command latched and the
+  sine's setpoint written into ``io.spool``;
 - ``tick_us``: ``DeviceBatch.tick`` (the dict path: NodeInput in, NodeOutput out).
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -37,15 +40,17 @@ FIGURES = ("python_fw_us", "compiled_fw_us", "compiled_view_us", "plant_us", "se
            "tick_us")  # fmt: skip
 
 
-def _timed(fn, ticks: int, repeat: int) -> float:
-    """Median µs per call of ``fn`` over ``repeat`` runs of ``ticks`` calls (thread CPU time)."""
-    runs = []
+def _timed(fns: dict, ticks: int, repeat: int) -> dict[str, float]:
+    """Median µs per call of each function over ``repeat`` runs of ``ticks`` calls (thread CPU time); the
+    functions take turns run by run, so a change of the machine's load hits all of them alike."""
+    runs: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeat):
-        t0 = time.thread_time()
-        for _ in range(ticks):
-            fn()
-        runs.append((time.thread_time() - t0) / ticks * 1e6)
-    return statistics.median(runs)
+        for name, fn in fns.items():
+            t0 = time.thread_time()
+            for _ in range(ticks):
+                fn()
+            runs[name].append((time.thread_time() - t0) / ticks * 1e6)
+    return {name: statistics.median(r) for name, r in runs.items()}
 
 
 def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
@@ -57,6 +62,7 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
     from firmware_model.device_params import ActuatorLimits
     from firmware_model.firmware import FirmwareBatch
     from firmware_model.params import IEHAParams
+    from firmware_model.plant import Plant
     from firmware_model.types import DeviceState
 
     p = IEHAParams()
@@ -64,7 +70,7 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
     lim = ActuatorLimits.from_plant_params(p)
     cmd = {"Mode": 1.0, "FaultReset": 0.0, "SpoolPositionSetpoint": 2e-5}
     rd = (0.05, 1e-3, 2e5, 1e5, 2e-5, 2e-5, 0.01, p.P_s)
-    out: dict[str, float] = {}
+    fns = {}
 
     # the former Python firmware, one object per node
     old = [ref.Firmware(nid, None, lim) for nid in nodes]
@@ -80,13 +86,13 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
         for fw in old:
             fw.step(cmd, (), (), *rd)
 
-    out["python_fw_us"] = _timed(python_fw, ticks, repeat)
+    fns["python_fw_us"] = python_fw
 
     def compiled_view() -> None:
         for fw in views:
             fw.step(cmd, (), (), *rd)
 
-    out["compiled_view_us"] = _timed(compiled_view, ticks, repeat)
+    fns["compiled_view_us"] = compiled_view
 
     # the compiled batch through its arrays, as the emulator drives DeviceBatch.io
     fwb = FirmwareBatch(nodes, [None] * n, [lim] * n)
@@ -102,33 +108,54 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
     for _ in range(60):
         compiled_fw()
     assert (fwb.I[K.I_STATE] == int(DeviceState.ENABLED)).all()
-    out["compiled_fw_us"] = _timed(compiled_fw, ticks, repeat)
-    # the same inputs give the same outputs on both paths (a benchmark of a wrong path would be worthless)
-    assert all(a.counters() == b.counters() for a, b in zip(views, old, strict=True))
+    fns["compiled_fw_us"] = compiled_fw
 
     # whole device ticks vs the plant alone
     dev = DeviceBatch(nodes, p, seed=1)
     io = dev.io
     io.mode[:], io.reset[:], io.spool[:], io.has_spool[:] = 1.0, 0.0, 2e-5, 1
 
+    sine = [5e-5 * math.sin(2 * math.pi * k / 1000.0) for k in range(1000)]  # ±0.05 mm, 1 Hz: no end stop
+    kio = [0]
+
     def tick_io() -> None:
+        io.spool[:] = sine[kio[0] % 1000]
+        kio[0] += 1
         io.cmd[:] = 1
         dev.tick_io()
 
     for _ in range(60):
         tick_io()
     assert (io.state == int(DeviceState.ENABLED)).all(), "nodes not ENABLED: the benchmark is wrong"
-    out["tick_io_us"] = _timed(tick_io, ticks, repeat)
-    inputs = {nid: NodeInput(command=cmd) for nid in nodes}
-    out["tick_us"] = _timed(lambda: dev.tick(inputs), ticks, repeat)
+    fns["tick_io_us"] = tick_io
+    kt = [0]
+    cmds = [{nid: NodeInput(command={**cmd, "SpoolPositionSetpoint": x}) for nid in nodes} for x in sine]
 
-    plant, sensors = dev.plant, dev.sensors
+    def tick() -> None:
+        dev.tick(cmds[kt[0] % 1000])
+        kt[0] += 1
+
+    fns["tick_us"] = tick
+
+    sensors = dev.sensors
+    plant = Plant([p] * n, n)  # the plant alone, its own instance on the same setpoints
     mode = np.full(n, 1, dtype=np.int64)
-    setp = np.full(n, 2e-5)
+    setp = np.zeros(n)
     fx = np.zeros(n)
-    out["plant_us"] = _timed(lambda: plant.step_arrays(mode, setp, fx), ticks, repeat)
+    kp = [0]
+
+    def plant_step() -> None:
+        setp[:] = sine[kp[0] % 1000]
+        kp[0] += 1
+        plant.step_arrays(mode, setp, fx)
+
+    fns["plant_us"] = plant_step
     meas = np.empty((9, n))
-    out["sensors_us"] = _timed(lambda: sensors.measure_into(plant._st, plant._T_oil_ro, meas), ticks, repeat)
+    fns["sensors_us"] = lambda: sensors.measure_into(plant._st, plant._T_oil_ro, meas)
+    out = _timed(fns, ticks, repeat)
+    # the same inputs gave the same outputs on both per-node paths (a benchmark of a wrong path is worthless)
+    assert all(a.counters() == b.counters() for a, b in zip(views, old, strict=True))
+    assert all(fw.state == DeviceState.ENABLED for fw in old + views + dev.firmware)
     return out
 
 
