@@ -4,10 +4,10 @@ Why: the kernels are ``@njit(cache=True)`` and numba compiles lazily, per functi
 signature, on first call. A realtime loop that makes the first call waits seconds to a minute (on a cold
 cache, a loaded machine) inside its first tick; the controller on the other end sees no answer. So every
 process that runs the model calls :func:`warmup` before its loop: it runs the code paths the loops use —
-``DeviceBatch.tick`` (plant step + sensors), ``Plant.step(record=True)``, ``Sensors.measure`` of a
+``DeviceBatch.tick`` (plant step + sensors + firmware), ``Plant.step(record=True)``, ``Sensors.measure`` of a
 read-only snapshot and of a plain state object — on a throw-away single actuator, which makes numba
 compile or load every signature they need (one cache index file per kernel: ``step_kernel``,
-``init_pistons``, ``check_inputs``, ``sensors._measure_kernel``). The plant's component functions are
+``init_pistons``, ``check_inputs``, ``sensors._measure_kernel``, ``_firmware_kernel.firmware_step`` and its helpers). The plant's component functions are
 ``inline="always"``: numba inlines their code into the kernel that calls them, so they have no compiled
 code or cache file of their own. A warm cache makes this a load of ~1 s; nothing here touches the caller's
 devices.
@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 _MODULES = (
+    "firmware_model._firmware_kernel",
     "firmware_model._kernel",
     "firmware_model.carriage",
     "firmware_model.coil",

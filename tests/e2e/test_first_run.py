@@ -15,6 +15,7 @@ import sys
 import pytest
 
 from emulator import demo
+from firmware_model import warmup
 
 from .conftest import ROOT, new_bus
 
@@ -35,7 +36,8 @@ def test_demo_succeeds_with_an_empty_numba_cache(tmp_path):
         env=env,
     )
     assert "compiling the model kernels" in p.stdout  # the cache really was cold
-    assert len(list(cache.rglob("*.nbi"))) == 21  # every kernel compiled (and cached) up front
+    # every compiled entry point of the model cached up front (inlined functions have no cache file)
+    assert len(list(cache.rglob("*.nbi"))) == len(warmup.kernels())
     # never an error (exit 1: "no feedback", a FAULT, a missing file) on the first run
     assert p.returncode in (0, demo.EXIT_NOT_REPRESENTATIVE), p.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())

@@ -12,8 +12,9 @@ def _signatures() -> dict[str, int]:
 def test_warmup_covers_every_kernel_signature_the_runtime_uses():
     W.warmup()
     names = set(W.kernels())
-    # the 4 compiled kernels: one cache index file each (the component functions are inlined into them)
-    entry = {"_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel"}
+    # the compiled kernels: one cache index file each (the component functions are inlined into them)
+    entry = {"_kernel.step_kernel", "_kernel.init_pistons", "_kernel.check_inputs", "sensors._measure_kernel",
+             "_firmware_kernel.firmware_step"}
     assert entry <= names
     assert len(W.dispatchers()) > len(names)
     before = _signatures()
