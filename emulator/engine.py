@@ -41,14 +41,17 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, EncodeError
+from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
+from dbc.codec import Codec, Decoded, EncodeError
 from dbc.ids import is_function
 from dbc.routes import rx_route, tx_route
-from firmware_model.device import DeviceBatch, NodeInput
+from firmware_model.device import DeviceBatch, NodeInput, NodeOutput
 from firmware_model.device_params import ParamRequest
+from firmware_model.firmware import REJECTION_REASONS
 from firmware_model.params import IEHAParams
 
-from . import bustiming
+from . import bustiming, engine_io
+from ._devio_adapter import device_io
 from .fault_effects import TxFrame
 from .fault_effects import effect as fault_effect
 from .faults import Fault
@@ -61,7 +64,6 @@ _CODECS: dict[bool, Codec] = {}
 # What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
 _RX_OWN, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
 _RX_CODE = {"Command": _RX_COMMAND, "ParamRequest": _RX_PARAM, "Sync": _RX_SYNC}
-_EMPTY: tuple = ()
 _TX_ORDER = ("Emergency", "ParamResponse", "Feedback", "Diagnostics", "Heartbeat")  # per node, as _encode
 
 
@@ -128,8 +130,18 @@ class Engine:
         self.bus_timing = bus_timing
         self.bitrate = bitrate
         self.data_bitrate = data_bitrate
-        self.sender = E2ESender()
-        self.receivers = {n: E2EReceiver(self._max_delta(n)) for n in self.nodes}
+        # the device's arrays (DEVICE_IO): its own when it has them, else the temporary adapter
+        self.io, self._tick_io = device_io(self.device)
+        io = self.io
+        self._col = {n: self.device.index(n) for n in self.nodes}
+        self._cmd = CommandBatch(
+            self.codec, "Command", self.nodes,
+            {"Mode": (io.mode, None), "FaultReset": (io.reset, None),
+             "SpoolPositionSetpoint": (io.spool, io.has_spool), "CoilCurrentSetpoint": (io.current, io.has_current)},
+            io.cmd, io.rej, REJECTION_REASONS, [self._max_delta(n) for n in self.nodes],
+        )  # fmt: skip
+        self.receivers = self._cmd.receivers  # per node; the batch and the per-frame route share their state
+        self.sender = BatchSender("Feedback", self.nodes)
         self.f_ext = dict.fromkeys(self.nodes, 0.0)
         self.faults: list[Fault] = list(faults or [])
         self.rng = np.random.default_rng([self.seed, 0xFA17])
@@ -138,7 +150,8 @@ class Engine:
         self.tick_count = 0  # ticks run so far; the device tick of the last one is tick_count - 1
         self.sync_count = 0
         self.last_sync_counter: int | None = None
-        self.outputs: dict[int, Any] = {}
+        self._outputs: dict[int, NodeOutput] | None = {}
+        self._src = np.zeros((engine_io.N_ROWS, len(self.nodes)))
         self._held: list[tuple[int, int, int, can.Message]] = []  # (due tick, seq, offset ns, msg)
         self._seq = itertools.count()
         self._own_ids = {
@@ -154,16 +167,13 @@ class Engine:
         self._tick_mod = self._signal_modulus("Feedback", "Tick")
         self._wire_counter: dict[int, int] = {}  # last alive counter on the wire per Feedback ID (faults)
         self._tx_key = {f: "tx." + f for f in TX_FUNCTIONS}
-        self._dividers = {n: self._divider(n) for n in self.nodes}  # FeedbackRateDivider, per node
+        self._dividers = np.array([self._divider(n) for n in self.nodes], dtype=np.int64)  # FeedbackRateDivider
         self._device_faults_seen = False
-        # per node, one NodeInput reused every tick; only the nodes that received something (or whose
-        # external force changes) are handed to the device (the others: nothing received, force kept)
-        self._inputs = {n: NodeInput() for n in self.nodes}
-        self._tin: dict[int, NodeInput] = {}
         self._f_ext_pending: set[int] = set()
-        self._preq_seen = False
+        self._preq: dict[int, list[ParamRequest]] = {}
         self._route = self._rx_routes()
         self._tx_specs = {n: tuple(self._tx_spec(f, n) for f in _TX_ORDER) for n in self.nodes}
+        self._tx_batches()
         self._fault_split()
 
     # ------------------------------------------------------------------ helpers
@@ -205,7 +215,8 @@ class Engine:
             elif fn == "ParamRequest":
                 route[fid] = (_RX_PARAM, node)
             else:
-                route[fid] = (_RX_CODE[fn], node, rx_route(self.codec, fn, node, self.receivers.get(node)))
+                r = rx_route(self.codec, fn, node, self.receivers.get(node))
+                route[fid] = (_RX_CODE[fn], node, r, self._col.get(node, -1))
         return route
 
     def _tx_spec(self, function: str, node: int) -> tuple:
@@ -219,6 +230,33 @@ class Engine:
         except KeyError:
             r = None
         return (r, function, node, self._tx_key[function])
+
+    def _tx_batches(self) -> None:
+        """The batched encoders of the cyclic frames (:class:`dbc.batch.FrameBatch`), with the tick phase
+        and period of each node: Feedback every FeedbackRateDivider ticks, Diagnostics / Heartbeat on their
+        cycle, staggered by node ID."""
+        nodes = np.array(self.nodes, dtype=np.int64)
+        self._batches: list[tuple[str, FrameBatch, np.ndarray, np.ndarray, Any, Any]] = []
+        for f in ("Feedback", "Diagnostics", "Heartbeat"):
+            if not self._has(f, self.nodes[0]):
+                continue
+            every = 0 if f == "Feedback" else self._every[f]
+            if f != "Feedback" and not every:
+                continue
+            b = FrameBatch(self.codec, f, self.nodes, engine_io.sources(f, self.fd),
+                           self.sender if f == "Feedback" else None, saturate=True)  # fmt: skip
+            period = self._dividers if f == "Feedback" else np.full(len(self.nodes), every, dtype=np.int64)
+            phase = np.zeros(len(self.nodes), dtype=np.int64) if f == "Feedback" else nodes
+            # Diagnostics / Heartbeat: is any node due at k % every (no kernel call on the other ticks)
+            due = None if f == "Feedback" else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
+            self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
+
+    @property
+    def outputs(self) -> dict[int, NodeOutput]:
+        """Each node's outputs of the last tick as ``NodeOutput`` (built on first access after a tick)."""
+        if self._outputs is None:
+            self._outputs = engine_io.outputs(self.nodes, self.io, self._src, self.fd)
+        return self._outputs
 
     WIRE_REFRESH = 32  # exact stuffing recomputed every 32nd frame of an ID (it costs ~20 µs a frame)
 
@@ -272,30 +310,28 @@ class Engine:
         the tick are held and come out of a later tick.
         """
         k = self.tick_count  # the device tick about to run (0-based, = time in ticks)
-        tin = self._tin
+        io = self.io
         self._receive(frames_in)
         if self._f_ext_pending:
             for n in self._f_ext_pending:
-                inp = tin.get(n) or self._touch(n)
-                inp.f_ext = self.f_ext[n]
+                io.f_ext[self._col[n]] = self.f_ext[n]
             self._f_ext_pending.clear()
         if len(self.faults) != self._n_faults:  # the list was changed behind inject()
             self._fault_split()
         if self._dev_faults or self._device_faults_seen:
-            self._apply_device_faults(k, tin)
-        self.outputs = self.device.tick(tin)
-        for inp in tin.values():  # back to "nothing received" for the next tick
-            inp.command = None
-            inp.rejections = _EMPTY
-            inp.param_requests = _EMPTY
-            inp.f_ext = None
-        tin.clear()
+            self._apply_device_faults(k)
+        preq = self._preq
+        if preq:
+            self._preq = {}
+            self._tick_io(preq)
+        else:
+            self._tick_io()
+        self._outputs = None
         self.tick_count += 1
-        if self._preq_seen:
-            self._preq_seen = False
-            for n in self.nodes:  # E2EMaxCounterDelta may have been written
+        if preq:
+            for i, n in enumerate(self.nodes):  # E2EMaxCounterDelta may have been written
                 self.receivers[n].max_delta = self._max_delta(n)
-                self._dividers[n] = self._divider(n)  # FeedbackRateDivider may have been written
+                self._dividers[i] = self._divider(n)  # FeedbackRateDivider may have been written
         frames = self._encode(k)
         if self.faults:
             frames = self._tx_faults(k, frames)
@@ -322,15 +358,14 @@ class Engine:
         return frames
 
     # ------------------------------------------------------------------ receive
-    def _touch(self, node: int) -> NodeInput:
-        inp = self._tin[node] = self._inputs[node]
-        return inp
-
     def _receive(self, frames_in: Sequence[can.Message]) -> None:
-        """Decode the tick's frames into the reused NodeInputs of ``self._tin`` (never raises)."""
+        """Decode the tick's frames into the device's input arrays (never raises): Commands the batch
+        takes are queued and decoded together; any other Command first decodes the queue (arrival order),
+        then goes through the per-frame route, whose verdict lands in the same arrays."""
         # the hot path of every tick: plain local counts, folded into the counters once at the end
         c = self.counters
-        tin, route, cache = self._tin, self._route, self._wire_cache
+        route, cache, batch = self._route, self._wire_cache, self._cmd
+        takes, add = batch.takes, batch.add
         refresh = self.WIRE_REFRESH
         n_frames = n_own = n_foreign = n_other = n_cmd = 0
         wire = 0
@@ -363,21 +398,23 @@ class Engine:
             if kind == _RX_OWN:
                 continue
             if kind == _RX_COMMAND:
-                node = r[1]
+                try:
+                    ok = takes(msg)
+                except Exception:
+                    ok = False
+                if ok:
+                    add(r[3], msg.data)
+                    continue
+                batch.flush()
                 res = r[2](msg)
-                inp = tin.get(node) or self._touch(node)
                 if res.__class__ is dict:
-                    if inp.command is not None:
+                    if batch.accept(r[3], res):
                         c["rx.command_superseded"] += 1
-                    inp.command = res
                     n_cmd += 1
                 else:
                     c["rx.rejected." + res] += 1
                     c["e2e.Command." + res] += 1
-                    if inp.rejections:
-                        inp.rejections.append(res)
-                    else:
-                        inp.rejections = [res]
+                    batch.reject(r[3], res)
             elif kind == _RX_NODE:
                 n_other += 1
             elif kind == _RX_DEVICE:
@@ -391,6 +428,15 @@ class Engine:
                     c["e2e.Sync." + res] += 1
             else:
                 self._param_request(msg, r[1])
+        batch.flush()
+        rejected, valid, superseded = batch.take_totals()
+        if valid or rejected:
+            n_cmd += valid
+            if superseded:
+                c["rx.command_superseded"] += superseded
+            for reason, v in rejected.items():
+                c["rx.rejected." + reason] += v
+                c["e2e.Command." + reason] += v
         if n_frames:
             c["rx.frames"] += n_frames
             self.rx_wire_ns += wire
@@ -422,17 +468,12 @@ class Engine:
                 return
         else:
             s = res.signals
-        inp = self._tin.get(node) or self._touch(node)
         req = ParamRequest(
             index=int(s.get("ParamIndex", 0)),
             access=int(s.get("ParamAccess", 0)),
             value=float(s.get("ParamValue", 0.0)),
         )
-        if inp.param_requests:
-            inp.param_requests.append(req)
-        else:
-            inp.param_requests = [req]
-        self._preq_seen = True
+        self._preq.setdefault(node, []).append(req)
         c["rx.param_request"] += 1
 
     def _on_sync(self, signals: dict[str, Any]) -> None:
@@ -447,31 +488,52 @@ class Engine:
 
     # ------------------------------------------------------------------ transmit
     def _encode(self, k: int) -> list[tuple[int, can.Message]]:
+        """The tick's frames, per node in ``_TX_ORDER`` (nodes ascending): Emergency and ParamResponse
+        per frame (events), the cyclic ones from the batched encoders."""
+        io, src = self.io, self._src
+        engine_io.fill(src, io, self._tick_mod)
+        due: list[tuple[str, list[Any]]] = []
+        for f, b, period, phase, any_due, make in self._batches:
+            if any_due is not None and not any_due[k % len(any_due)]:
+                continue
+            payloads = b.encode(src, k, period, phase)
+            if payloads:
+                due.append((f, self._messages(f, b, payloads, make)))
+        events = io.param_responses or io.n_emerg.any()
+        if len(due) == 1 and not events:  # the usual tick: Feedback only
+            return [(0, m) for m in due[0][1] if m is not None]
         frames: list[tuple[int, can.Message]] = []
-        diag_every = self._every["Diagnostics"]
-        hb_every = self._every["Heartbeat"]
-        outputs, fd, tick_mod, dividers = self.outputs, self.fd, self._tick_mod, self._dividers
         enc = self._enc
-        for n, (em_s, pr_s, fb_s, diag_s, hb_s) in self._tx_specs.items():
-            out = outputs[n]
-            if out.emergencies:
-                for em in out.emergencies:
-                    enc(frames, em_s, em)
-            if out.param_responses:
-                for pr in out.param_responses:
-                    enc(frames, pr_s, pr)
-            if k % dividers[n] == 0:
-                fb = out.feedback  # a fresh dict every tick (DeviceBatch), ours to change
-                if fd and out.diagnostics:
-                    for key, v in out.diagnostics.items():
-                        fb.setdefault(key, v)
-                fb["Tick"] = int(out.tick) % tick_mod
-                enc(frames, fb_s, fb)
-            if diag_every and (k + n) % diag_every == 0 and out.diagnostics:
-                enc(frames, diag_s, out.diagnostics)
-            if hb_every and (k + n) % hb_every == 0 and out.heartbeat:
-                enc(frames, hb_s, out.heartbeat)
+        n_emerg, emerg, presp = io.n_emerg.tolist(), io.emerg, io.param_responses
+        for i, (n, (em_s, pr_s, _, _, _)) in enumerate(self._tx_specs.items()):
+            for j in range(n_emerg[i]):
+                enc(frames, em_s, {"FaultCode": int(emerg[i, j, 0]), "FaultData": float(emerg[i, j, 1])})
+            for pr in presp.get(n, ()):
+                enc(frames, pr_s, pr)
+            for _, msgs in due:
+                m = msgs[i]
+                if m is not None:
+                    frames.append((0, m))
         return frames
+
+    def _messages(self, function: str, b: FrameBatch, payloads: list, make: Any) -> list[Any]:
+        """can.Messages of a batch's payloads (None where not due or not encodable, counted as the
+        per-frame path counts an encode error)."""
+        out: list[Any] = []
+        ok = 0
+        for i, (fid, data) in enumerate(zip(b.frame_ids, payloads, strict=True)):
+            if data is None:
+                err = b.error(i, self._src)
+                if err is not None:
+                    self.counters["tx.encode_error." + function] += 1
+                    self.last_encode_error = f"{function} node {b.nodes[i]}: {err}"
+                out.append(None)
+            else:
+                out.append(make(fid, data))
+                ok += 1
+        if ok:
+            self.counters[self._tx_key[function]] += ok
+        return out
 
     def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
         r, function, node, key = spec
@@ -500,15 +562,14 @@ class Engine:
         self._corrupt_counter = any(f.type == "corrupt_counter" for f in self.faults)
         self._n_faults = len(self.faults)
 
-    def _apply_device_faults(self, k: int, tin: dict[int, Any]) -> None:
+    def _apply_device_faults(self, k: int) -> None:
         """Write this tick's plant/sensor fault modifiers and external forces (reset when inactive)."""
         active = [f for f in self._dev_faults if f.active(k)]
         if not active and not self._device_faults_seen:
             return
         self._device_faults_seen = bool(active)
-        for n in self.nodes:  # the force of each node from its base value (a fault's force ends with it)
-            inp = tin.get(n) or self._touch(n)
-            inp.f_ext = self.f_ext[n]
+        # the force of each node from its base value (a fault's force ends with it); the effects add to it
+        tin = {n: NodeInput(f_ext=self.f_ext[n]) for n in self.nodes}
         dev = self.device
         plant, sensors = dev.plant, dev.sensors
         plant.leak_factor[:] = 1.0
@@ -525,6 +586,8 @@ class Engine:
                 if f.applies(n):
                     f.apply_device(self, k, n, dev.index(n), tin)
                     c[key] += 1
+        for n, inp in tin.items():
+            self.io.f_ext[self._col[n]] = inp.f_ext
 
     def _tx_faults(self, k: int, frames: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
         active = [f for f in self._txf if f.active(k)]

@@ -1,0 +1,178 @@
+"""The compiled loops of :mod:`dbc.batch`: one call decodes a tick's Command frames or encodes one frame kind
+for every node of a bus.
+
+Why compiled: per frame, the Python codec costs a few µs of interpreter work (CRC table lookups, the alive
+counter, shifts and masks per signal); at 16 nodes × 1 kHz that is most of the device's budget. Here the
+same arithmetic runs over all frames of a tick in one call. The expressions are those of ``dbc.fastcodec``
+and ``dbc.e2e`` in the same IEEE order (``round`` half-to-even = ``np.rint``, ``raw * scale + offset``,
+``value / factor``), which is what keeps every byte and verdict equal (``tests/dbc/test_batch.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# verdict codes of the decode kernel; dbc.batch maps them to dbc.codec.Reason strings
+R_CRC, R_COUNTER, R_OUT_OF_RANGE, R_NAN, R_MALFORMED = range(5)
+T_VALID, T_SUPERSEDED = 5, 6  # totals[5], totals[6]: accepted frames, accepted frames that replaced one
+COUNTER_MODULO = 16
+
+
+@njit(cache=True)
+def _bits(data, j, start, length):
+    """Raw little-endian (Intel) bits of one signal of frame j."""
+    u = 0
+    pos = start
+    got = 0
+    while got < length:
+        byte = pos >> 3
+        off = pos & 7
+        take = min(8 - off, length - got)
+        u |= ((np.int64(data[j, byte]) >> off) & ((1 << take) - 1)) << got
+        got += take
+        pos += take
+    return u
+
+
+@njit(cache=True)
+def decode_commands(data, idx, table, crc_reg, xor_out, last, max_delta,
+                    start, length, signed, check_raw, rmin, rmax, scale, offset, factor, group,
+                    mux, branch_of, target, values, present, cmd, rej, reason_col, totals, tmp, tpres):  # fmt: skip
+    """Check and decode frames ``data[j]`` (node column ``idx[j]``) in arrival order.
+
+    E2E as ``dbc.e2e``: CRC over the data-ID register and bytes 1..L-1, then the alive counter (low nibble
+    of byte 1) against ``last``/``max_delta`` of the node (``last`` < 0: nothing accepted yet). A valid frame
+    writes its signals to ``values[target[s]][i]`` / ``present[target[s]][i]`` and sets ``cmd[i]``; a
+    rejected one counts in ``rej[i, reason_col[reason]]``. ``totals``: per-reason, valid, superseded."""
+    m, L = data.shape
+    nsig = start.shape[0]
+    for j in range(m):
+        i = idx[j]
+        r = crc_reg[i]
+        for b in range(1, L):
+            r = table[r ^ data[j, b]]
+        reason = -1
+        if (r ^ xor_out) != data[j, 0]:
+            reason = R_CRC
+        else:
+            c = np.int64(data[j, 1] & 0x0F)
+            lst = last[i]
+            if lst >= 0:
+                delta = (c - lst) % COUNTER_MODULO
+                if delta == 0:
+                    reason = R_COUNTER
+                elif delta > max_delta[i]:
+                    last[i] = c
+                    reason = R_COUNTER
+                else:
+                    last[i] = c
+            else:
+                last[i] = c
+        if reason < 0:
+            for s in range(nsig):
+                tpres[s] = 0
+            sel = -1  # root signals first (DBC order), then the multiplexer's branch
+            for phase in range(2):
+                for s in range(nsig):
+                    if (phase == 0 and group[s] != -1) or (phase == 1 and group[s] != sel):
+                        continue
+                    raw = _bits(data, j, start[s], length[s])
+                    if signed[s] and raw & (1 << (length[s] - 1)):
+                        raw -= 1 << length[s]
+                    if check_raw[s] and not (rmin[s] <= raw <= rmax[s]):
+                        reason = R_OUT_OF_RANGE
+                        break
+                    v = raw * scale[s] + offset[s]
+                    if factor[s] != 1.0:
+                        v = v * factor[s]
+                    tmp[s] = v
+                    tpres[s] = 1
+                    if s == mux:
+                        sel = branch_of[raw] if 0 <= raw < branch_of.shape[0] else -2
+                if reason >= 0:
+                    break
+                if phase == 0 and mux >= 0:
+                    if sel == -2:
+                        reason = R_MALFORMED
+                        break
+                    if sel < 0:
+                        break  # a multiplexer value without signals: root signals only
+                elif phase == 0:
+                    break
+        if reason >= 0:
+            rej[i, reason_col[reason]] += 1
+            totals[reason] += 1
+            continue
+        if cmd[i]:
+            totals[T_SUPERSEDED] += 1
+        cmd[i] = 1
+        totals[T_VALID] += 1
+        for s in range(nsig):
+            t = target[s]
+            if t >= 0:
+                if tpres[s]:
+                    values[t][i] = tmp[s]
+                present[t][i] = tpres[s]
+
+
+@njit(cache=True)
+def encode_frames(vals, rows, start, length, has_range, emin, emax, mn, mx, scale, offset, factor,
+                  k, period, phase, e2e, counters, cnt_start, table, crc_reg, xor_out, saturate,
+                  out, status):  # fmt: skip
+    """Encode the frames due this tick: node i is due when ``period[i] > 0`` and ``(k + phase[i]) %
+    period[i] == 0``. Signal s takes ``vals[rows[s], i]`` (SI; ``rows[s] < 0``: CRC/Counter of E2E frames).
+    ``status[i]``: -1 not due, 0 encoded into ``out[i]``, else 1 + 2·s + (0 NaN | 1 out of range).
+
+    E2E frames draw the node's alive counter before anything else (``E2ESender.next_counter`` is an argument
+    of the per-frame encoder, so it advances even when a value then fails) and get their CRC in byte 0."""
+    n, L = out.shape
+    nsig = start.shape[0]
+    done = 0
+    for i in range(n):
+        p = period[i]
+        if p <= 0 or (k + phase[i]) % p != 0:
+            status[i] = -1
+            continue
+        for b in range(L):
+            out[i, b] = 0
+        c = 0
+        if e2e:
+            c = counters[i]
+            c = cnt_start if c < 0 else (c + 1) % COUNTER_MODULO
+            counters[i] = c
+        st = 0
+        for s in range(nsig):
+            r = rows[s]
+            if r < 0:
+                continue
+            v = vals[r, i]
+            if factor[s] != 1.0:
+                v = v / factor[s]
+            if has_range[s] and not (emin[s] <= v <= emax[s]):
+                if v != v:
+                    st = 1 + 2 * s
+                    break
+                if not saturate:
+                    st = 2 + 2 * s
+                    break
+                v = mn[s] if v < mn[s] else mx[s]
+            raw = np.int64(np.rint((v - offset[s]) / scale[s])) & ((1 << length[s]) - 1)
+            pos = start[s]
+            got = 0
+            while got < length[s]:
+                take = min(8 - (pos & 7), length[s] - got)
+                out[i, pos >> 3] |= np.uint8(((raw >> got) & ((1 << take) - 1)) << (pos & 7))
+                got += take
+                pos += take
+        status[i] = st
+        if st != 0:
+            continue
+        done += 1
+        if e2e:
+            out[i, 1] |= np.uint8(c & 0x0F)
+            reg = crc_reg[i]
+            for b in range(1, L):
+                reg = table[reg ^ out[i, b]]
+            out[i, 0] = np.uint8(reg ^ xor_out)
+    return done
