@@ -182,66 +182,74 @@ class CommandBatch:
                 branch_of[max(lo, 0) : hi + 1] = -1
             for mid in branches:
                 branch_of[mid] = mid
-        self._branch_of = branch_of
-        self._sig = (
-            np.array([s["start"] for s in sigs], dtype=np.int64),
-            np.array([s["length"] for s in sigs], dtype=np.int64),
-            np.array([s["signed"] for s in sigs], dtype=np.bool_),
-            np.array([s["check_raw"] for s in sigs], dtype=np.bool_),
-            np.array([s["rmin"] for s in sigs], dtype=np.int64),
-            np.array([s["rmax"] for s in sigs], dtype=np.int64),
-            _f64(s["scale"] for s in sigs),
-            _f64(s["offset"] for s in sigs),
-            _f64(factor.get(s["name"], 1.0) for s in sigs),
-            group,
-        )
-        scratch = np.zeros(n, dtype=np.int8)
         self.targets = dict(targets)
         tnames = list(self.targets)
-        self._target = np.array([tnames.index(nm) if nm in self.targets else -1 for nm in names], dtype=np.int64)
-        self._values = tuple(self.targets[nm][0] for nm in tnames)
-        self._present = tuple(self.targets[nm][1] if self.targets[nm][1] is not None else scratch.copy()
-                              for nm in tnames)  # fmt: skip
+        target = [tnames.index(nm) if nm in self.targets else -1 for nm in names]
+        self._isig = np.array([[s["start"] for s in sigs], [s["length"] for s in sigs],
+                               [int(s["signed"]) for s in sigs], [int(s["check_raw"]) for s in sigs],
+                               [s["rmin"] for s in sigs], [s["rmax"] for s in sigs], list(group), target],
+                              dtype=np.int64)  # fmt: skip
+        self._fsig = np.array([[float(s["scale"]) for s in sigs], [float(s["offset"]) for s in sigs],
+                               [float(factor.get(s["name"], 1.0)) for s in sigs]])  # fmt: skip
+        scratch = np.zeros(n, dtype=np.int8)
+        values = tuple(self.targets[nm][0] for nm in tnames)
+        present = tuple(self.targets[nm][1] if self.targets[nm][1] is not None else scratch.copy()
+                        for nm in tnames)  # fmt: skip
         crc = codec.crc
-        self._table = np.array(crc.table, dtype=np.int64)
-        self._xor = int(crc.xor_out)
-        self._crc_reg = np.array([codec.message(function, nd).crc_reg for nd in self.nodes], dtype=np.int64)
         self.cmd, self.rej = cmd, rej
-        self.reason_col = np.array([list(reasons).index(r) for r in KERNEL_REASONS], dtype=np.int64)
         self.reasons = tuple(reasons)
-        self.last = np.full(n, -1, dtype=np.int64)
-        self.max_delta = np.array([int(v) for v in max_delta], dtype=np.int64)
+        cfg = np.array([int(crc.xor_out), self.mux, *[self.reasons.index(r) for r in KERNEL_REASONS]],
+                       dtype=np.int64)  # fmt: skip
+        # rows: data-ID CRC register, last accepted counter (-1: none), E2EMaxCounterDelta
+        self._e2e = np.array([[codec.message(function, nd).crc_reg for nd in self.nodes], [-1] * n,
+                              [int(v) for v in max_delta]], dtype=np.int64)  # fmt: skip
+        self.last, self.max_delta = self._e2e[1], self._e2e[2]
         self.receivers = {nd: BatchReceiver(function, nd, i, self.last, self.max_delta)
                           for i, nd in enumerate(self.nodes)}  # fmt: skip
         self.totals = np.zeros(7, dtype=np.int64)
-        self._tmp = np.zeros(len(sigs))
-        self._tpres = np.zeros(len(sigs), dtype=np.int8)
         self._data: list[bytes | bytearray] = []
         self._idx: list[int] = []
+        self._ran = False
+        table = np.array(crc.table, dtype=np.int64)
+        self._consts = (table, self._e2e, self._isig, self._fsig, branch_of, values, present, cmd, rej, cfg,
+                        self.totals)  # fmt: skip
+        self._kernel = K.compiled(K.decode_commands, self._frames([]), np.zeros(0, dtype=np.int64),
+                                  *self._consts)  # fmt: skip
 
-    def takes(self, msg: Any) -> bool:
-        """Can the kernel take this frame (a data frame of bytes/bytearray of the DBC length = dlc)?
-        May raise on an object that is not a frame (the caller treats that as the per-frame route's case)."""
+    def _frames(self, data: list) -> np.ndarray:
+        return np.frombuffer(b"".join(data), dtype=np.uint8).reshape(len(data), self.length)
+
+    def take(self, msg: Any) -> bytes | bytearray | None:
+        """The payload if the kernel can take this frame (a data frame of bytes/bytearray, DBC length =
+        dlc), else None. May raise on an object that is not a frame (then it is the per-frame route's)."""
         msg.timestamp  # noqa: B018 - the codec reads it first: an object without it is malformed
         data = msg.data
         cls = data.__class__
-        return (not (msg.is_remote_frame or msg.is_error_frame) and (cls is bytearray or cls is bytes)
-                and len(data) == self.length and msg.dlc == self.length)  # fmt: skip
+        if (not (msg.is_remote_frame or msg.is_error_frame) and (cls is bytearray or cls is bytes)
+                and len(data) == self.length and msg.dlc == self.length):  # fmt: skip
+            return data
+        return None
 
     def add(self, col: int, data: bytes | bytearray) -> None:
+        """Queue a payload that :meth:`take` gave for node column ``col`` (also: ``queue`` lists)."""
         self._data.append(data)
         self._idx.append(col)
+
+    @property
+    def queue(self) -> tuple[list, list]:
+        """(payloads, node columns) waiting for :meth:`flush`; appending to both is :meth:`add`."""
+        return self._data, self._idx
 
     def flush(self) -> None:
         """Decode the queued frames (arrival order) into the targets, ``cmd``, ``rej`` and :attr:`totals`."""
         if not self._idx:
             return
-        data = np.frombuffer(b"".join(self._data), dtype=np.uint8).reshape(len(self._idx), self.length)
+        data = self._frames(self._data)
         idx = np.array(self._idx, dtype=np.int64)
-        self._data, self._idx = [], []
-        K.decode_commands(data, idx, self._table, self._crc_reg, self._xor, self.last, self.max_delta,
-                          *self._sig, self.mux, self._branch_of, self._target, self._values, self._present,
-                          self.cmd, self.rej, self.reason_col, self.totals, self._tmp, self._tpres)  # fmt: skip
+        self._data.clear()
+        self._idx.clear()
+        self._kernel(data, idx, *self._consts)
+        self._ran = True
 
     def accept(self, col: int, signals: Mapping[str, Any]) -> bool:
         """Latch a frame the per-frame route accepted (as the kernel does); True if it replaced one."""
@@ -261,13 +269,12 @@ class CommandBatch:
 
     def take_totals(self) -> tuple[dict[str, int], int, int]:
         """({reason: count}, valid, superseded) of the kernel since the last call; resets them."""
-        t = self.totals
-        if not t.any():
+        if not self._ran:
             return {}, 0, 0
-        out = {r: int(t[i]) for i, r in enumerate(KERNEL_REASONS) if t[i]}
-        valid, sup = int(t[K.T_VALID]), int(t[K.T_SUPERSEDED])
-        t[:] = 0
-        return out, valid, sup
+        self._ran = False
+        t = self.totals.tolist()
+        self.totals[:] = 0
+        return {r: t[i] for i, r in enumerate(KERNEL_REASONS) if t[i]}, t[K.T_VALID], t[K.T_SUPERSEDED]
 
 
 class FrameBatch:
@@ -300,38 +307,56 @@ class FrameBatch:
         self._sigs = sigs
         self._factor = _f64(factor.get(s["name"], 1.0) for s in sigs)
         self._rows = np.array([-1 if s["name"] in skip else int(sources[s["name"]]) for s in sigs], dtype=np.int64)
-        self._sig = (
-            np.array([s["start"] for s in sigs], dtype=np.int64),
-            np.array([s["length"] for s in sigs], dtype=np.int64),
-            np.ones(len(sigs), dtype=np.bool_),
-            _f64(s["emin"] for s in sigs), _f64(s["emax"] for s in sigs),
-            _f64(s["min"] for s in sigs), _f64(s["max"] for s in sigs),
-            _f64(s["scale"] for s in sigs), _f64(s["offset"] for s in sigs), self._factor,
-        )  # fmt: skip
+        isig = np.array([self._rows, [s["start"] for s in sigs], [s["length"] for s in sigs]], dtype=np.int64)
+        keys = ("emin", "emax", "min", "max", "scale", "offset")
+        fsig = np.array([[float(s[key]) for s in sigs] for key in keys] + [self._factor])
         if self.e2e and sender is not None and list(sender._cols) != self.nodes:
             raise ValueError("the sender's nodes are not the batch's")
         self.sender = sender
-        self._counters = sender.counters if sender is not None else np.zeros(len(self.nodes), dtype=np.int64)
-        self._start = sender.start if sender is not None else 0
+        n = len(self.nodes)
+        counters = sender.counters if sender is not None else np.zeros(n, dtype=np.int64)
         crc = codec.crc
-        self._table = np.array(crc.table, dtype=np.int64)
-        self._xor = int(crc.xor_out)
-        self._crc_reg = np.array([codec.message(function, nd).crc_reg for nd in self.nodes], dtype=np.int64)
+        table = np.array(crc.table, dtype=np.int64)
+        crc_reg = np.array([codec.message(function, nd).crc_reg for nd in self.nodes], dtype=np.int64)
         self.saturate = saturate
-        self.out = np.zeros((len(self.nodes), self.length), dtype=np.uint8)
-        self.status = np.zeros(len(self.nodes), dtype=np.int64)
+        self._cfg = np.array([0, int(self.e2e), sender.start if sender is not None else 0, int(crc.xor_out),
+                              int(saturate)], dtype=np.int64)  # fmt: skip
+        self.out = np.zeros((n, self.length), dtype=np.uint8)
+        self.status = np.zeros(n, dtype=np.int64)
+        self._slices = [(i * self.length, (i + 1) * self.length) for i in range(n)]
+        self._isig, self._fsig, self._counters, self._crc, self._table = isig, fsig, counters, crc_reg, table
+        self.any_failed = False
+        self._kernel: Callable | None = None  # compiled for the caller's array types on the first call
 
     def encode(self, vals: np.ndarray, k: int, period: np.ndarray, phase: np.ndarray) -> list[bytes | None]:
         """Payloads of node columns due at tick ``k`` (``(k + phase) % period == 0``); ``[]`` when none is
         due, else one entry per node: bytes, or None (not due, or not encodable: see :meth:`error`)."""
-        done = K.encode_frames(vals, self._rows, *self._sig, k, period, phase, self.e2e, self._counters,
-                               self._start, self._table, self._crc_reg, self._xor, self.saturate, self.out,
-                               self.status)  # fmt: skip
-        st = self.status
-        if done == 0 and not (st > 0).any():
+        kernel = self._kernel
+        if kernel is None:
+            kernel = self._kernel = self._compile(vals, period, phase)
+        self._cfg[0] = k
+        done = kernel(vals, self._isig, self._fsig, period, phase, self._counters, self._crc, self._table,
+                      self._cfg, self.out, self.status)  # fmt: skip
+        if done == len(self._slices):
+            self.any_failed = False
+            blob = self.out.tobytes()
+            return [blob[a:b] for a, b in self._slices]
+        st = self.status.tolist()
+        self.any_failed = max(st) > 0
+        if done == 0 and not self.any_failed:
             return []
-        blob, L = self.out.tobytes(), self.length
-        return [blob[i * L : (i + 1) * L] if s == 0 else None for i, s in enumerate(st.tolist())]
+        blob = self.out.tobytes()
+        return [blob[a:b] if s == 0 else None for (a, b), s in zip(self._slices, st, strict=True)]
+
+    def _compile(self, vals: np.ndarray, period: np.ndarray, phase: np.ndarray) -> Callable:
+        """The kernel for these argument types, warmed with nothing due (no counter drawn)."""
+        return K.compiled(K.encode_frames, vals, self._isig, self._fsig, np.zeros_like(period), phase,
+                          self._counters.copy(), self._crc, self._table, self._cfg.copy(), self.out.copy(),
+                          self.status.copy())  # fmt: skip
+
+    def failed(self) -> list[int]:
+        """Node columns whose frame was due but not encodable in the last :meth:`encode`."""
+        return np.flatnonzero(self.status > 0).tolist() if self.any_failed else []
 
     def error(self, col: int, vals: np.ndarray) -> EncodeError | None:
         """The codec's EncodeError for node column ``col`` after :meth:`encode` (None if it encoded)."""

@@ -36,17 +36,25 @@ def _bits(data, j, start, length):
 
 
 @njit(cache=True)
-def decode_commands(data, idx, table, crc_reg, xor_out, last, max_delta,
-                    start, length, signed, check_raw, rmin, rmax, scale, offset, factor, group,
-                    mux, branch_of, target, values, present, cmd, rej, reason_col, totals, tmp, tpres):  # fmt: skip
+def decode_commands(data, idx, table, e2e, isig, fsig, branch_of, values, present, cmd, rej, cfg, totals):
     """Check and decode frames ``data[j]`` (node column ``idx[j]``) in arrival order.
 
-    E2E as ``dbc.e2e``: CRC over the data-ID register and bytes 1..L-1, then the alive counter (low nibble
-    of byte 1) against ``last``/``max_delta`` of the node (``last`` < 0: nothing accepted yet). A valid frame
-    writes its signals to ``values[target[s]][i]`` / ``present[target[s]][i]`` and sets ``cmd[i]``; a
-    rejected one counts in ``rej[i, reason_col[reason]]``. ``totals``: per-reason, valid, superseded."""
+    ``e2e`` rows: data-ID CRC register, last accepted counter (< 0: none yet), max counter delta, per node.
+    ``isig`` rows: start, length, signed, check_raw, raw min, raw max, branch (-1 root), target (-1 none);
+    ``fsig`` rows: scale, offset, SI factor; ``cfg``: CRC xor-out, multiplexer signal (-1 none), then the
+    ``rej`` column of each verdict code. E2E as ``dbc.e2e``: CRC over the data-ID register and bytes
+    1..L-1, then the alive counter (low nibble of byte 1). A valid frame writes its signals to
+    ``values[target][i]`` / ``present[target][i]`` and sets ``cmd[i]``; a rejected one counts in
+    ``rej[i, cfg[2 + reason]]``. ``totals``: per verdict code, then valid, superseded."""
     m, L = data.shape
-    nsig = start.shape[0]
+    nsig = isig.shape[1]
+    xor_out, mux = cfg[0], cfg[1]
+    crc_reg, last, max_delta = e2e[0], e2e[1], e2e[2]
+    start, length, signed, check_raw, rmin, rmax, group, target = (
+        isig[0], isig[1], isig[2], isig[3], isig[4], isig[5], isig[6], isig[7])  # fmt: skip
+    scale, offset, factor = fsig[0], fsig[1], fsig[2]
+    tmp = np.empty(nsig)
+    tpres = np.zeros(nsig, dtype=np.int8)
     for j in range(m):
         i = idx[j]
         r = crc_reg[i]
@@ -90,18 +98,15 @@ def decode_commands(data, idx, table, crc_reg, xor_out, last, max_delta,
                     tpres[s] = 1
                     if s == mux:
                         sel = branch_of[raw] if 0 <= raw < branch_of.shape[0] else -2
-                if reason >= 0:
+                if reason >= 0 or phase == 1:
                     break
-                if phase == 0 and mux >= 0:
-                    if sel == -2:
-                        reason = R_MALFORMED
-                        break
-                    if sel < 0:
-                        break  # a multiplexer value without signals: root signals only
-                elif phase == 0:
+                if mux < 0 or sel == -1:
+                    break  # no multiplexer, or a value of its range without signals: root signals only
+                if sel == -2:
+                    reason = R_MALFORMED
                     break
         if reason >= 0:
-            rej[i, reason_col[reason]] += 1
+            rej[i, cfg[2 + reason]] += 1
             totals[reason] += 1
             continue
         if cmd[i]:
@@ -117,17 +122,20 @@ def decode_commands(data, idx, table, crc_reg, xor_out, last, max_delta,
 
 
 @njit(cache=True)
-def encode_frames(vals, rows, start, length, has_range, emin, emax, mn, mx, scale, offset, factor,
-                  k, period, phase, e2e, counters, cnt_start, table, crc_reg, xor_out, saturate,
-                  out, status):  # fmt: skip
+def encode_frames(vals, isig, fsig, period, phase, counters, crc_reg, table, cfg, out, status):
     """Encode the frames due this tick: node i is due when ``period[i] > 0`` and ``(k + phase[i]) %
-    period[i] == 0``. Signal s takes ``vals[rows[s], i]`` (SI; ``rows[s] < 0``: CRC/Counter of E2E frames).
+    period[i] == 0``. ``isig`` rows: source row in ``vals`` (< 0: CRC/Counter of an E2E frame), start,
+    length; ``fsig`` rows: min - tolerance, max + tolerance, min, max, scale, offset, SI factor; ``cfg``: k,
+    E2E, the first counter value, CRC xor-out, saturate. Signal s of node i is ``vals[row, i]`` (SI).
     ``status[i]``: -1 not due, 0 encoded into ``out[i]``, else 1 + 2·s + (0 NaN | 1 out of range).
 
     E2E frames draw the node's alive counter before anything else (``E2ESender.next_counter`` is an argument
     of the per-frame encoder, so it advances even when a value then fails) and get their CRC in byte 0."""
     n, L = out.shape
-    nsig = start.shape[0]
+    nsig = isig.shape[1]
+    k, e2e, cnt_start, xor_out, saturate = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4]
+    rows, start, length = isig[0], isig[1], isig[2]
+    emin, emax, mn, mx, scale, offset, factor = fsig[0], fsig[1], fsig[2], fsig[3], fsig[4], fsig[5], fsig[6]
     done = 0
     for i in range(n):
         p = period[i]
@@ -149,7 +157,7 @@ def encode_frames(vals, rows, start, length, has_range, emin, emax, mn, mx, scal
             v = vals[r, i]
             if factor[s] != 1.0:
                 v = v / factor[s]
-            if has_range[s] and not (emin[s] <= v <= emax[s]):
+            if not (emin[s] <= v <= emax[s]):
                 if v != v:
                     st = 1 + 2 * s
                     break
@@ -176,3 +184,17 @@ def encode_frames(vals, rows, start, length, has_range, emin, emax, mn, mx, scal
                 reg = table[reg ^ out[i, b]]
             out[i, 0] = np.uint8(reg ^ xor_out)
     return done
+
+
+def compiled(dispatcher, *args):
+    """The compiled function of ``dispatcher`` for exactly these argument types, called without numba's
+    per-call type dispatch (≈ 0.3 µs per argument, more than the work for one bus's frames). Only for
+    calls whose arguments keep these types (the caller's arrays are allocated once); falls back to the
+    dispatcher where numba does not expose the entry point."""
+    from numba import typeof
+
+    dispatcher(*args)
+    try:
+        return dispatcher.overloads[tuple(typeof(a) for a in args)].entry_point
+    except Exception:  # pragma: no cover - another numba version
+        return dispatcher

@@ -365,7 +365,9 @@ class Engine:
         # the hot path of every tick: plain local counts, folded into the counters once at the end
         c = self.counters
         route, cache, batch = self._route, self._wire_cache, self._cmd
-        takes, add = batch.takes, batch.add
+        take = batch.take
+        q_data, q_col = batch.queue
+        add_data, add_col = q_data.append, q_col.append
         refresh = self.WIRE_REFRESH
         n_frames = n_own = n_foreign = n_other = n_cmd = 0
         wire = 0
@@ -399,11 +401,12 @@ class Engine:
                 continue
             if kind == _RX_COMMAND:
                 try:
-                    ok = takes(msg)
+                    data = take(msg)
                 except Exception:
-                    ok = False
-                if ok:
-                    add(r[3], msg.data)
+                    data = None
+                if data is not None:
+                    add_data(data)
+                    add_col(r[3])
                     continue
                 batch.flush()
                 res = r[2](msg)
@@ -499,9 +502,10 @@ class Engine:
             payloads = b.encode(src, k, period, phase)
             if payloads:
                 due.append((f, self._messages(f, b, payloads, make)))
-        events = io.param_responses or io.n_emerg.any()
-        if len(due) == 1 and not events:  # the usual tick: Feedback only
-            return [(0, m) for m in due[0][1] if m is not None]
+        if not (io.param_responses or np.count_nonzero(io.n_emerg)):  # the usual tick: no events
+            if len(due) == 1:
+                return [(0, m) for m in due[0][1] if m is not None]
+            return [(0, m) for ms in zip(*(msgs for _, msgs in due)) for m in ms if m is not None]
         frames: list[tuple[int, can.Message]] = []
         enc = self._enc
         n_emerg, emerg, presp = io.n_emerg.tolist(), io.emerg, io.param_responses
@@ -519,38 +523,18 @@ class Engine:
     def _messages(self, function: str, b: FrameBatch, payloads: list, make: Any) -> list[Any]:
         """can.Messages of a batch's payloads (None where not due or not encodable, counted as the
         per-frame path counts an encode error)."""
-        out: list[Any] = []
-        ok = 0
-        for i, (fid, data) in enumerate(zip(b.frame_ids, payloads, strict=True)):
-            if data is None:
-                err = b.error(i, self._src)
-                if err is not None:
-                    self.counters["tx.encode_error." + function] += 1
-                    self.last_encode_error = f"{function} node {b.nodes[i]}: {err}"
-                out.append(None)
-            else:
-                out.append(make(fid, data))
-                ok += 1
+        fids = b.frame_ids
+        if None not in payloads:  # every node due and encoded (the usual Feedback)
+            self.counters[self._tx_key[function]] += len(payloads)
+            return [make(fid, data) for fid, data in zip(fids, payloads, strict=True)]
+        out = [None if data is None else make(fid, data) for fid, data in zip(fids, payloads, strict=True)]
+        ok = len(out) - out.count(None)
         if ok:
             self.counters[self._tx_key[function]] += ok
-        return out
-
-    def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
-        r, function, node, key = spec
-        try:
-            if r is None:
-                self.codec.message(function, node)  # raises the KeyError that names the missing frame
-            data = r.encode(signals)
-            aid, is_fd, brs = r.frame_id, r.is_fd, r.brs
-        except (EncodeError, KeyError, ValueError, TypeError, OverflowError) as e:
+        for i in b.failed():  # as the per-frame path counts an encode error
             self.counters["tx.encode_error." + function] += 1
-            self.last_encode_error = f"{function} node {node}: {e}"
-            return
-        msg = can.Message(
-            arbitration_id=aid, data=data, is_extended_id=False, is_fd=is_fd, bitrate_switch=brs
-        )
-        frames.append((0, msg))
-        self.counters[key] += 1
+            self.last_encode_error = f"{function} node {b.nodes[i]}: {b.error(i, self._src)}"
+        return out
 
     # ------------------------------------------------------------------ faults
     def _fault_split(self) -> None:
