@@ -133,7 +133,9 @@ def _layout(codec: Codec, function: str, nodes: Sequence[int]) -> tuple[Any, lis
     if first.e2e:
         pos = {s["name"]: (s["start"], s["length"]) for s in sigs}
         if pos.get("CRC") != (0, 8) or pos.get("Counter") != (8, 4):
-            raise NotImplementedError(f"{function}: E2E fields not at CRC byte 0, Counter low nibble of byte 1")
+            raise NotImplementedError(
+                f"{function}: E2E fields not at CRC byte 0, Counter low nibble of byte 1"
+            )
     return first, sigs, first.cantools
 
 
@@ -158,7 +160,7 @@ class CommandBatch:
         first, sigs, msg = _layout(codec, function, nodes)
         if not first.e2e:
             raise NotImplementedError(f"{function}: the batch decodes E2E-protected frames")
-        root, muxer, branches = _signal_groups(msg)
+        _, muxer, branches = _signal_groups(msg)
         self.function, self.nodes, self.length = function, [int(n) for n in nodes], first.length
         self.col = {n: i for i, n in enumerate(self.nodes)}
         n = len(self.nodes)
@@ -294,7 +296,12 @@ class FrameBatch:
             raise NotImplementedError(f"{function}: an E2E frame needs a BatchSender")
         if any(s["emin"] is None for s in sigs):
             raise NotImplementedError(f"{function}: a signal without a range")
-        self.function, self.nodes, self.length, self.e2e = function, [int(n) for n in nodes], first.length, first.e2e
+        self.function, self.nodes, self.length, self.e2e = (
+            function,
+            [int(n) for n in nodes],
+            first.length,
+            first.e2e,
+        )
         self.frame_ids = [codec.message(function, nd).frame_id for nd in self.nodes]
         self.is_fd, self.brs = first.is_fd, first.brs and first.is_fd
         skip = {"CRC", "Counter"} if self.e2e else set()
@@ -306,7 +313,9 @@ class FrameBatch:
         self._msgs = [codec.message(function, nd).name for nd in self.nodes]
         self._sigs = sigs
         self._factor = _f64(factor.get(s["name"], 1.0) for s in sigs)
-        self._rows = np.array([-1 if s["name"] in skip else int(sources[s["name"]]) for s in sigs], dtype=np.int64)
+        self._rows = np.array(
+            [-1 if s["name"] in skip else int(sources[s["name"]]) for s in sigs], dtype=np.int64
+        )
         isig = np.array([self._rows, [s["start"] for s in sigs], [s["length"] for s in sigs]], dtype=np.int64)
         keys = ("emin", "emax", "min", "max", "scale", "offset")
         fsig = np.array([[float(s[key]) for s in sigs] for key in keys] + [self._factor])
@@ -371,7 +380,9 @@ class FrameBatch:
         v = float(vals[self._rows[s], col])
         if self._factor[s] != 1.0:
             v = v / float(self._factor[s])
-        return EncodeError("out_of_range", name, self._msgs[col], f"{v!r} outside [{info['min']}, {info['max']}]")
+        return EncodeError(
+            "out_of_range", name, self._msgs[col], f"{v!r} outside [{info['min']}, {info['max']}]"
+        )
 
 
 def message_factory(is_fd: bool, brs: bool) -> Callable[[int, bytes], Any]:

@@ -43,17 +43,14 @@ import numpy as np
 
 from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
 from dbc.codec import Codec, Decoded, EncodeError
-from dbc.ids import is_function
 from dbc.routes import rx_route, tx_route
-from firmware_model.device import DeviceBatch, NodeInput, NodeOutput
+from firmware_model.device import DeviceBatch, NodeOutput
 from firmware_model.device_params import ParamRequest
 from firmware_model.firmware import REJECTION_REASONS
 from firmware_model.params import IEHAParams
 
-from . import bustiming, engine_io
+from . import bustiming, engine_faults, engine_io
 from ._devio_adapter import device_io
-from .fault_effects import TxFrame
-from .fault_effects import effect as fault_effect
 from .faults import Fault
 from .metrics import Counters
 
@@ -134,12 +131,13 @@ class Engine:
         self.io, self._tick_io = device_io(self.device)
         io = self.io
         self._col = {n: self.device.index(n) for n in self.nodes}
+        targets = {"Mode": (io.mode, None), "FaultReset": (io.reset, None),
+                   "SpoolPositionSetpoint": (io.spool, io.has_spool),
+                   "CoilCurrentSetpoint": (io.current, io.has_current)}  # fmt: skip
+        deltas = [self._max_delta(n) for n in self.nodes]
         self._cmd = CommandBatch(
-            self.codec, "Command", self.nodes,
-            {"Mode": (io.mode, None), "FaultReset": (io.reset, None),
-             "SpoolPositionSetpoint": (io.spool, io.has_spool), "CoilCurrentSetpoint": (io.current, io.has_current)},
-            io.cmd, io.rej, REJECTION_REASONS, [self._max_delta(n) for n in self.nodes],
-        )  # fmt: skip
+            self.codec, "Command", self.nodes, targets, io.cmd, io.rej, REJECTION_REASONS, deltas
+        )
         self.receivers = self._cmd.receivers  # per node; the batch and the per-frame route share their state
         self.sender = BatchSender("Feedback", self.nodes)
         self.f_ext = dict.fromkeys(self.nodes, 0.0)
@@ -167,7 +165,9 @@ class Engine:
         self._tick_mod = self._signal_modulus("Feedback", "Tick")
         self._wire_counter: dict[int, int] = {}  # last alive counter on the wire per Feedback ID (faults)
         self._tx_key = {f: "tx." + f for f in TX_FUNCTIONS}
-        self._dividers = np.array([self._divider(n) for n in self.nodes], dtype=np.int64)  # FeedbackRateDivider
+        self._dividers = np.array(
+            [self._divider(n) for n in self.nodes], dtype=np.int64
+        )  # FeedbackRateDivider
         self._device_faults_seen = False
         self._f_ext_pending: set[int] = set()
         self._preq: dict[int, list[ParamRequest]] = {}
@@ -248,7 +248,11 @@ class Engine:
             period = self._dividers if f == "Feedback" else np.full(len(self.nodes), every, dtype=np.int64)
             phase = np.zeros(len(self.nodes), dtype=np.int64) if f == "Feedback" else nodes
             # Diagnostics / Heartbeat: is any node due at k % every (no kernel call on the other ticks)
-            due = None if f == "Feedback" else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
+            due = (
+                None
+                if f == "Feedback"
+                else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
+            )
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
 
     @property
@@ -334,7 +338,7 @@ class Engine:
                 self._dividers[i] = self._divider(n)  # FeedbackRateDivider may have been written
         frames = self._encode(k)
         if self.faults:
-            frames = self._tx_faults(k, frames)
+            frames = engine_faults.apply_tx(self, k, frames)
             held = self._held
             while held and held[0][0] <= k:
                 _, _, off, msg = heapq.heappop(held)
@@ -505,7 +509,8 @@ class Engine:
         if not (io.param_responses or np.count_nonzero(io.n_emerg)):  # the usual tick: no events
             if len(due) == 1:
                 return [(0, m) for m in due[0][1] if m is not None]
-            return [(0, m) for ms in zip(*(msgs for _, msgs in due)) for m in ms if m is not None]
+            per_node = zip(*(msgs for _, msgs in due), strict=True)  # Feedback, Diagnostics, Heartbeat
+            return [(0, m) for ms in per_node for m in ms if m is not None]
         frames: list[tuple[int, can.Message]] = []
         enc = self._enc
         n_emerg, emerg, presp = io.n_emerg.tolist(), io.emerg, io.param_responses
@@ -536,92 +541,29 @@ class Engine:
             self.last_encode_error = f"{function} node {b.nodes[i]}: {b.error(i, self._src)}"
         return out
 
+    def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
+        r, function, node, key = spec
+        try:
+            if r is None:
+                self.codec.message(function, node)  # raises the KeyError that names the missing frame
+            data = r.encode(signals)
+            aid, is_fd, brs = r.frame_id, r.is_fd, r.brs
+        except (EncodeError, KeyError, ValueError, TypeError, OverflowError) as e:
+            self.counters["tx.encode_error." + function] += 1
+            self.last_encode_error = f"{function} node {node}: {e}"
+            return
+        msg = can.Message(
+            arbitration_id=aid, data=data, is_extended_id=False, is_fd=is_fd, bitrate_switch=brs
+        )
+        frames.append((0, msg))
+        self.counters[key] += 1
+
     # ------------------------------------------------------------------ faults
     def _fault_split(self) -> None:
-        """The effects of the fault windows (:mod:`emulator.fault_effects`), device-side and transmit-side
-        (in scenario order), so that a tick with no fault in a family does not look at the others."""
-        effects = [fault_effect(f) for f in self.faults]
-        self._dev_faults = [e for e in effects if e.device]
-        self._txf = [e for e in effects if not e.device]
-        self._corrupt_counter = any(f.type == "corrupt_counter" for f in self.faults)
-        self._n_faults = len(self.faults)
+        engine_faults.split(self)
 
     def _apply_device_faults(self, k: int) -> None:
-        """Write this tick's plant/sensor fault modifiers and external forces (reset when inactive)."""
-        active = [f for f in self._dev_faults if f.active(k)]
-        if not active and not self._device_faults_seen:
-            return
-        self._device_faults_seen = bool(active)
-        # the force of each node from its base value (a fault's force ends with it); the effects add to it
-        tin = {n: NodeInput(f_ext=self.f_ext[n]) for n in self.nodes}
-        dev = self.device
-        plant, sensors = dev.plant, dev.sensors
-        plant.leak_factor[:] = 1.0
-        plant.supply_factor[:] = 1.0
-        plant.spool_stuck[:] = False
-        for ch in sensors.bias:
-            sensors.bias[ch][:] = 0.0
-            sensors.noise[ch][:] = 0.0
-            sensors.stuck[ch][:] = False
-        c = self.counters
-        for f in active:
-            key = f"faults.{f.type}.active_ticks"
-            for n in self.nodes:
-                if f.applies(n):
-                    f.apply_device(self, k, n, dev.index(n), tin)
-                    c[key] += 1
-        for n, inp in tin.items():
-            self.io.f_ext[self._col[n]] = inp.f_ext
-
-    def _tx_faults(self, k: int, frames: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
-        active = [f for f in self._txf if f.active(k)]
-        if not active:
-            if self._corrupt_counter:
-                for _, msg in frames:
-                    if is_function(msg.arbitration_id, "Feedback") and msg.data:
-                        self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
-            return frames
-        first = [f for f in active if not f.late]
-        late = [f for f in active if f.late]
-        out: list[tuple[int, can.Message]] = []
-        for off, msg in frames:
-            function, node = self._node_of[msg.arbitration_id]
-            fr = TxFrame(function, node, off, msg)
-            for f in first:
-                if f.applies(node):
-                    f.apply_frame(self, k, fr)
-            for f in late:
-                if f.applies(node):
-                    f.apply_frame(self, k, fr)
-            if not fr.keep:
-                continue
-            msg = fr.msg
-            if function == "Feedback" and msg.data:
-                self._wire_counter.setdefault(msg.arbitration_id, msg.data[1] & 0x0F)
-                if not fr.corrupted_counter:
-                    self._wire_counter[msg.arbitration_id] = msg.data[1] & 0x0F
-            self._place(out, k, fr.off, msg)
-            for _ in range(fr.copies):
-                self._place(
-                    out,
-                    k,
-                    fr.off,
-                    can.Message(
-                        arbitration_id=msg.arbitration_id,
-                        data=bytes(msg.data),
-                        is_extended_id=False,
-                        is_fd=msg.is_fd,
-                        bitrate_switch=msg.bitrate_switch,
-                    ),
-                )
-        return out
-
-    def _place(self, out: list, k: int, off: int, msg: can.Message) -> None:
-        if off >= self.period_ns:
-            ticks, rest = divmod(off, self.period_ns)
-            heapq.heappush(self._held, (k + ticks, next(self._seq), rest, msg))
-        else:
-            out.append((off, msg))
+        engine_faults.apply_device(self, k)
 
     # ------------------------------------------------------------------ results
     def summary(self) -> dict[str, Any]:

@@ -26,7 +26,12 @@ FEEDBACK = {"Position": _CH["position"], "Velocity": _CH["velocity"], "PressureA
 DIAGNOSTICS = {"Eccentricity": _CH["eccentricity"], "SpoolPosition": _CH["spool_position"],
                "CoilCurrent": _CH["coil_current"], "SupplyPressure": _CH["supply_pressure"],
                "OilTemperature": _CH["oil_temperature"]}  # fmt: skip
-HEARTBEAT = {"State": ROW_STATE, "FaultCode": ROW_FAULT, "UptimeMs": ROW_UPTIME, "FirmwareVersion": ROW_VERSION}
+HEARTBEAT = {
+    "State": ROW_STATE,
+    "FaultCode": ROW_FAULT,
+    "UptimeMs": ROW_UPTIME,
+    "FirmwareVersion": ROW_VERSION,
+}
 
 
 def sources(function: str, fd: bool) -> dict[str, int]:
@@ -63,6 +68,7 @@ def outputs(nodes: list[int], io: Any, src: np.ndarray, fd: bool) -> dict[int, N
               "FirmwareVersion": int(v[ROW_VERSION])}  # fmt: skip
         em = [{"FaultCode": int(io.emerg[i, j, 0]), "FaultData": float(io.emerg[i, j, 1])}
               for j in range(int(io.n_emerg[i]))]  # fmt: skip
-        out[n] = NodeOutput(fb, diag, hb, em, list(io.param_responses.get(n, ())), DeviceState(int(v[ROW_STATE])),
-                            FaultCode(int(v[ROW_FAULT])), int(io.tick))  # fmt: skip
+        pr = list(io.param_responses.get(n, ()))
+        state, fault = DeviceState(int(v[ROW_STATE])), FaultCode(int(v[ROW_FAULT]))
+        out[n] = NodeOutput(fb, diag, hb, em, pr, state, fault, int(io.tick))
     return out

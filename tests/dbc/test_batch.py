@@ -39,7 +39,8 @@ class Rx:
 values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e-3, 1e-3), st.floats(-12, 12))
 frame = st.tuples(
     st.sampled_from(NODES),
-    st.sampled_from(["ok", "ok", "ok", "random", "flip", "mode", "skip", "repeat", "short", "remote", "list"]),
+    st.sampled_from(["ok", "ok", "ok", "random", "flip", "mode", "skip", "repeat", "short", "remote",
+                     "list"]),
     st.integers(0, 2), st.integers(0, 1), values, values,
     st.binary(min_size=8, max_size=8), st.integers(0, 63),
 )  # fmt: skip
