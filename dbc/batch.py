@@ -200,8 +200,8 @@ class CommandBatch:
         crc = codec.crc
         self.cmd, self.rej = cmd, rej
         self.reasons = tuple(reasons)
-        cfg = np.array([int(crc.xor_out), self.mux, *[self.reasons.index(r) for r in KERNEL_REASONS]],
-                       dtype=np.int64)  # fmt: skip
+        cols = [self.reasons.index(r) for r in KERNEL_REASONS]
+        cfg = np.array([int(crc.xor_out), self.mux, *cols, self.length], dtype=np.int64)
         # rows: data-ID CRC register, last accepted counter (-1: none), E2EMaxCounterDelta
         self._e2e = np.array([[codec.message(function, nd).crc_reg for nd in self.nodes], [-1] * n,
                               [int(v) for v in max_delta]], dtype=np.int64)  # fmt: skip
@@ -215,11 +215,9 @@ class CommandBatch:
         table = np.array(crc.table, dtype=np.int64)
         self._consts = (table, self._e2e, self._isig, self._fsig, branch_of, values, present, cmd, rej, cfg,
                         self.totals)  # fmt: skip
-        self._kernel = K.compiled(K.decode_commands, self._frames([]), np.zeros(0, dtype=np.int64),
-                                  *self._consts)  # fmt: skip
-
-    def _frames(self, data: list) -> np.ndarray:
-        return np.frombuffer(b"".join(data), dtype=np.uint8).reshape(len(data), self.length)
+        if n > 255:  # pragma: no cover - a bus has at most 16 nodes
+            raise NotImplementedError("node columns are passed as bytes")
+        self._kernel = K.compiled(K.decode_commands, b"", b"", *self._consts)
 
     def take(self, msg: Any) -> bytes | bytearray | None:
         """The payload if the kernel can take this frame (a data frame of bytes/bytearray, DBC length =
@@ -246,8 +244,7 @@ class CommandBatch:
         """Decode the queued frames (arrival order) into the targets, ``cmd``, ``rej`` and :attr:`totals`."""
         if not self._idx:
             return
-        data = self._frames(self._data)
-        idx = np.array(self._idx, dtype=np.int64)
+        data, idx = b"".join(self._data), bytes(self._idx)  # the kernel reads bytes as uint8 buffers
         self._data.clear()
         self._idx.clear()
         self._kernel(data, idx, *self._consts)

@@ -20,8 +20,8 @@ COUNTER_MODULO = 16
 
 
 @njit(cache=True)
-def _bits(data, j, start, length):
-    """Raw little-endian (Intel) bits of one signal of frame j."""
+def _bits(data, base, start, length):
+    """Raw little-endian (Intel) bits of one signal of the frame at ``data[base:]``."""
     u = 0
     pos = start
     got = 0
@@ -29,7 +29,7 @@ def _bits(data, j, start, length):
         byte = pos >> 3
         off = pos & 7
         take = min(8 - off, length - got)
-        u |= ((np.int64(data[j, byte]) >> off) & ((1 << take) - 1)) << got
+        u |= ((np.int64(data[base + byte]) >> off) & ((1 << take) - 1)) << got
         got += take
         pos += take
     return u
@@ -37,7 +37,8 @@ def _bits(data, j, start, length):
 
 @njit(cache=True)
 def decode_commands(data, idx, table, e2e, isig, fsig, branch_of, values, present, cmd, rej, cfg, totals):
-    """Check and decode frames ``data[j]`` (node column ``idx[j]``) in arrival order.
+    """Check and decode the frames of ``data`` (bytes: ``len(idx)`` payloads of ``cfg[7]`` bytes, frame j of
+    node column ``idx[j]``) in arrival order.
 
     ``e2e`` rows: data-ID CRC register, last accepted counter (< 0: none yet), max counter delta, per node.
     ``isig`` rows: start, length, signed, check_raw, raw min, raw max, branch (-1 root), target (-1 none);
@@ -46,7 +47,7 @@ def decode_commands(data, idx, table, e2e, isig, fsig, branch_of, values, presen
     1..L-1, then the alive counter (low nibble of byte 1). A valid frame writes its signals to
     ``values[target][i]`` / ``present[target][i]`` and sets ``cmd[i]``; a rejected one counts in
     ``rej[i, cfg[2 + reason]]``. ``totals``: per verdict code, then valid, superseded."""
-    m, L = data.shape
+    m, L = len(idx), cfg[7]
     nsig = isig.shape[1]
     xor_out, mux = cfg[0], cfg[1]
     crc_reg, last, max_delta = e2e[0], e2e[1], e2e[2]
@@ -57,14 +58,15 @@ def decode_commands(data, idx, table, e2e, isig, fsig, branch_of, values, presen
     tpres = np.zeros(nsig, dtype=np.int8)
     for j in range(m):
         i = idx[j]
+        base = j * L
         r = crc_reg[i]
         for b in range(1, L):
-            r = table[r ^ data[j, b]]
+            r = table[r ^ data[base + b]]
         reason = -1
-        if (r ^ xor_out) != data[j, 0]:
+        if (r ^ xor_out) != data[base]:
             reason = R_CRC
         else:
-            c = np.int64(data[j, 1] & 0x0F)
+            c = np.int64(data[base + 1] & 0x0F)
             lst = last[i]
             if lst >= 0:
                 delta = (c - lst) % COUNTER_MODULO
@@ -85,7 +87,7 @@ def decode_commands(data, idx, table, e2e, isig, fsig, branch_of, values, presen
                 for s in range(nsig):
                     if (phase == 0 and group[s] != -1) or (phase == 1 and group[s] != sel):
                         continue
-                    raw = _bits(data, j, start[s], length[s])
+                    raw = _bits(data, base, start[s], length[s])
                     if signed[s] and raw & (1 << (length[s] - 1)):
                         raw -= 1 << length[s]
                     if check_raw[s] and not (rmin[s] <= raw <= rmax[s]):

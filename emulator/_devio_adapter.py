@@ -52,12 +52,16 @@ class DeviceIOAdapter:
         self.io = DeviceIO(dev.n)
         self._inputs = [NodeInput() for _ in dev.node_ids]
         self._f_sent = np.zeros(dev.n)
+        self._had_emerg = False
+        self._state: list[int] = []
+        self._fault: list[int] = []
+        self._version: list[int] = []
 
     def tick_io(self, param_requests: Mapping[int, Sequence[ParamRequest]] | None = None) -> None:
         io, dev = self.io, self.dev
         ids = dev.node_ids
         tin: dict[int, NodeInput] = {}
-        for i in np.flatnonzero(io.cmd).tolist():
+        for i in [i for i, c in enumerate(io.cmd.tolist()) if c]:
             inp = tin[ids[i]] = self._inputs[i]
             c = {"Mode": float(io.mode[i]), "FaultReset": float(io.reset[i])}
             if io.has_spool[i]:
@@ -65,7 +69,7 @@ class DeviceIOAdapter:
             if io.has_current[i]:
                 c["CoilCurrentSetpoint"] = float(io.current[i])
             inp.command = c
-        if io.rej.any():
+        if np.count_nonzero(io.rej):
             for i in np.flatnonzero(io.rej.any(axis=1)).tolist():
                 inp = tin.setdefault(ids[i], self._inputs[i])
                 inp.rejections = [r for r, k in zip(REJECTION_REASONS, io.rej[i].tolist(), strict=True)
@@ -74,25 +78,36 @@ class DeviceIOAdapter:
             for nid, reqs in param_requests.items():
                 tin.setdefault(nid, self._inputs[dev.index(nid)]).param_requests = list(reqs)
         changed = io.f_ext != self._f_sent
-        if changed.any():
+        if np.count_nonzero(changed):
             for i in np.flatnonzero(changed).tolist():
                 tin.setdefault(ids[i], self._inputs[i]).f_ext = float(io.f_ext[i])
             self._f_sent[:] = io.f_ext
-        io.cmd[:] = 0
-        io.rej[:] = 0
+        io.cmd.fill(0)
+        io.rej.fill(0)
         outs = dev.tick(tin)
         for inp in tin.values():
             inp.command, inp.rejections, inp.param_requests, inp.f_ext = None, (), (), None
         io.param_responses = {}
         np.copyto(io.meas, dev._meas)  # the readings tick() sampled (its reused array, CHANNELS order)
         n_emerg = io.n_emerg
-        n_emerg[:] = 0
+        if self._had_emerg:
+            n_emerg.fill(0)
+            self._had_emerg = False
+        o = None
+        state = [o.heartbeat["State"] for o in outs.values()]
+        if state != self._state:
+            io.state[:] = self._state = state
+        fault = [o.heartbeat["FaultCode"] for o in outs.values()]
+        fault_changed = fault != self._fault
+        if fault_changed:
+            io.fault[:] = self._fault = fault
+        version = [o.heartbeat["FirmwareVersion"] for o in outs.values()]
+        if version != self._version:
+            io.version[:] = self._version = version
         for i, nid in enumerate(ids):
             o = outs[nid]
-            io.state[i] = int(o.state)
-            io.fault[i] = int(o.fault)
-            io.version[i] = int(o.heartbeat["FirmwareVersion"])
             if o.emergencies:
+                self._had_emerg = True
                 if len(o.emergencies) > MAX_EMERG:
                     raise RuntimeError(f"more than {MAX_EMERG} Emergency events in one tick")
                 n_emerg[i] = len(o.emergencies)
@@ -100,8 +115,9 @@ class DeviceIOAdapter:
                     io.emerg[i, j] = (e["FaultCode"], e["FaultData"])
             if o.param_responses:
                 io.param_responses[nid] = list(o.param_responses)
-            io.tick = int(o.tick)
-        io.fault_data[:] = [dev.firmware[i].fault_data for i in range(dev.n)]
+        io.tick = int(o.tick) if o is not None else io.tick
+        if fault_changed or any(fault):
+            io.fault_data[:] = [fw.fault_data for fw in dev.firmware]
 
 
 def device_io(dev: Any) -> tuple[Any, Any]:

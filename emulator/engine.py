@@ -174,6 +174,7 @@ class Engine:
         self._route = self._rx_routes()
         self._tx_specs = {n: tuple(self._tx_spec(f, n) for f in _TX_ORDER) for n in self.nodes}
         self._tx_batches()
+        self._fill = engine_io.filler(self._src, self.io, self._tick_mod)
         self._fault_split()
 
     # ------------------------------------------------------------------ helpers
@@ -498,7 +499,7 @@ class Engine:
         """The tick's frames, per node in ``_TX_ORDER`` (nodes ascending): Emergency and ParamResponse
         per frame (events), the cyclic ones from the batched encoders."""
         io, src = self.io, self._src
-        engine_io.fill(src, io, self._tick_mod)
+        self._fill()
         due: list[tuple[str, list[Any]]] = []
         for f, b, period, phase, any_due, make in self._batches:
             if any_due is not None and not any_due[k % len(any_due)]:

@@ -10,7 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numba import njit
 
+from dbc.batch_kernels import compiled
 from firmware_model.device import NodeOutput
 from firmware_model.device_params import TICK_S
 from firmware_model.sensors import CHANNELS
@@ -42,15 +44,31 @@ def sources(function: str, fd: bool) -> dict[str, int]:
     return dict({"Diagnostics": DIAGNOSTICS, "Heartbeat": HEARTBEAT}[function])
 
 
-def fill(src: np.ndarray, io: Any, tick_mod: int) -> None:
-    """This tick's source matrix from the device's output arrays (values as ``DeviceBatch.tick`` gives)."""
-    src[: len(CHANNELS)] = io.meas
-    src[ROW_STATE] = io.state
-    src[ROW_FAULT] = io.fault
-    tick = int(io.tick)
-    src[ROW_TICK] = tick % tick_mod
-    src[ROW_UPTIME] = tick * TICK_S
-    src[ROW_VERSION] = io.version
+@njit(cache=True)
+def _fill(src, meas, state, fault, version, tick, uptime):  # one compiled call: 6 numpy row copies cost ~2 µs
+    nch, n = meas.shape
+    for i in range(n):
+        for c in range(nch):
+            src[c, i] = meas[c, i]
+        src[nch, i] = state[i]
+        src[nch + 1, i] = fault[i]
+        src[nch + 2, i] = tick
+        src[nch + 3, i] = uptime
+        src[nch + 4, i] = version[i]
+
+
+def filler(src: np.ndarray, io: Any, tick_mod: int) -> Any:
+    """``fill()``: this tick's source matrix from the device's output arrays (values exactly as
+    ``DeviceBatch.tick`` puts them in its dicts: Tick on the wire's modulus, UptimeMs = k · TICK_S)."""
+    args = (src, io.meas, io.state, io.fault, io.version, 0.0, 0.0)
+    kernel = compiled(_fill, *args)
+    meas, state, fault, version = io.meas, io.state, io.fault, io.version
+
+    def fill() -> None:
+        tick = int(io.tick)
+        kernel(src, meas, state, fault, version, float(tick % tick_mod), tick * TICK_S)
+
+    return fill
 
 
 def outputs(nodes: list[int], io: Any, src: np.ndarray, fd: bool) -> dict[int, NodeOutput]:
