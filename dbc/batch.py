@@ -354,6 +354,12 @@ class FrameBatch:
         blob = self.out.tobytes()
         return [blob[a:b] if s == 0 else None for (a, b), s in zip(self._slices, st, strict=True)]
 
+    def prepare(self, vals: np.ndarray, period: np.ndarray, phase: np.ndarray) -> None:
+        """Compile (or load from numba's cache) the kernel for the arrays :meth:`encode` will get, so that
+        the first tick of a realtime loop does not wait for the compiler."""
+        if self._kernel is None:
+            self._kernel = self._compile(vals, period, phase)
+
     def _compile(self, vals: np.ndarray, period: np.ndarray, phase: np.ndarray) -> Callable:
         """The kernel for these argument types, warmed with nothing due (no counter drawn)."""
         return K.compiled(K.encode_frames, vals, self._isig, self._fsig, np.zeros_like(period), phase,

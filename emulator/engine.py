@@ -254,6 +254,7 @@ class Engine:
                 if f == "Feedback"
                 else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
             )
+            b.prepare(self._src, period, phase)  # compiled now, not in the first tick of a loop
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
 
     @property

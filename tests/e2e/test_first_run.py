@@ -35,7 +35,9 @@ def test_demo_succeeds_with_an_empty_numba_cache(tmp_path):
         env=env,
     )
     assert "compiling the model kernels" in p.stdout  # the cache really was cold
-    assert len(list(cache.rglob("*.nbi"))) == 21  # every kernel compiled (and cached) up front
+    index = [f.parent.name.split("_")[0] for f in cache.rglob("*.nbi")]
+    assert index.count("firmware") == 21  # every model kernel compiled (and cached) up front
+    assert index.count("dbc") == 3 and index.count("emulator") == 1  # the batch codec, the source fill
     # never an error (exit 1: "no feedback", a FAULT, a missing file) on the first run
     assert p.returncode in (0, demo.EXIT_NOT_REPRESENTATIVE), p.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
