@@ -6,7 +6,10 @@ arrival order. Nothing here reads a clock or touches a bus, so a recorded frame 
 Engine bit-exactly (``emulator.sim.replay_commands``).
 
 Receive side (never raises on any input): each frame is decoded by the DBC codec with the E2E receiver
-state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its own N).
+state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its own N). The tick's
+ordinary Commands are decoded together by ``dbc.batch.CommandBatch`` straight into the device's input
+arrays (DEVICE_IO: ``device.io``); any frame it cannot take goes through the per-frame route, in arrival
+order and on the same E2E state, so every verdict is the codec's.
 
 * ``Command`` for a hosted node: the last valid one of the tick is latched and handed to the firmware
   (earlier ones of the same tick are counted as superseded); each rejection (crc, counter, wrong_dlc,
@@ -21,8 +24,10 @@ state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` i
 Transmit side: the frames due this tick on the DBC's cycle times — Feedback every ``FeedbackRateDivider``
 ticks (a device parameter, writable over the bus), Diagnostics every ``GenMsgCycleTime`` (10 ms) and
 Heartbeat every 100 ms, staggered by node ID so that nodes do not all burst in one tick, Emergency and
-ParamResponse on event. In the FD profile the diagnostics signals ride in the one Feedback frame. Then the
-transmit-side faults of ``emulator.faults`` and, with ``bus_timing``, pacing to the wire time in ID order.
+ParamResponse on event. In the FD profile the diagnostics signals ride in the one Feedback frame. The cyclic
+frames of all nodes are encoded in one call each (``dbc.batch.FrameBatch``) from the device's output arrays
+(``emulator.engine_io``), the events per frame. Then the transmit-side faults (``emulator.engine_faults``)
+and, with ``bus_timing``, pacing to the wire time in ID order.
 
 Lock-step semantics (docs/architecture.md): the frames passed to tick k are those received between SYNC
 k−1 and SYNC k; tick k runs on them and its Feedback carries ``Tick`` = k (mod the signal's range).

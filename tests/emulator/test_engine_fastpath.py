@@ -168,3 +168,52 @@ def test_fast_mode_drains_the_virtual_bus_in_arrival_order():
         assert c["rx.command"] == 160 and c["rx.sync"] == 80 and c.get("sync.gaps", 0) == 0
         assert emu.state(2)["drive_setpoint"] == pytest.approx(2e-5, abs=1e-9)
     assert [m.arbitration_id for m in fb if m.arbitration_id in (0x181, 0x182)] == [0x181, 0x182] * 80
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops, st.lists(st.integers(1, 6), min_size=25, max_size=25))
+def test_a_ticks_mixed_frames_get_the_codecs_verdicts_in_arrival_order(draw_ops, sizes):
+    """Several Commands per tick, some the batch takes and some only the per-frame route does (lists,
+    remote frames, odd lengths): the counts per reason, the accepted and superseded ones and the E2E state
+    are those of ``codec.decode_si`` frame by frame with one receiver per node."""
+    codec = Codec()
+    eng = Engine([1, 2])
+    ref_rx = {n: E2EReceiver(eng.receivers[n].max_delta) for n in (1, 2)}
+    frames = _command_frames(draw_ops, codec, E2ESender())
+    want: dict[str, int] = {}
+    start = 0
+    for size in sizes:
+        tick, start = frames[start : start + size], start + size
+        if not tick:
+            break
+        latched: set[int] = set()
+        for m in tick:
+            node = m.arbitration_id - 0x200
+            ref = codec.decode_si(m, ref_rx[node])
+            if isinstance(ref, Decoded):
+                key = "rx.command_superseded" if node in latched else None
+                if key:
+                    want[key] = want.get(key, 0) + 1
+                latched.add(node)
+                want["rx.command"] = want.get("rx.command", 0) + 1
+            else:
+                for key in (f"rx.rejected.{ref.reason}", f"e2e.Command.{ref.reason}"):
+                    want[key] = want.get(key, 0) + 1
+        eng.tick(tick)
+        got = {k: v for k, v in eng.counters.items() if k.startswith(("rx.command", "rx.rejected", "e2e."))}
+        assert got == want
+        for n in (1, 2):
+            assert eng.receivers[n].last("Command", n) == ref_rx[n].last("Command", n)
+
+
+def test_outputs_are_built_from_the_device_arrays():
+    eng = Engine([2, 4])
+    assert eng.outputs == {}
+    for _ in range(3):
+        frames = eng.tick([])
+    out = eng.outputs
+    assert set(out) == {2, 4} and out[2].tick == eng.io.tick
+    fb = next(m for m in frames if m.arbitration_id == 0x182)
+    ref = Codec().encode_si("Feedback", 2, out[2].feedback, E2ESender(start=2), saturate=True)  # 3rd frame
+    assert bytes(ref.data) == bytes(fb.data)
+    assert out[4].heartbeat["State"] == int(out[4].state)
