@@ -13,6 +13,7 @@ from typing import Any
 __all__ = [
     "DBC_CLASSIC", "DBC_FD", "FUNCTIONS", "UNIT_TO_SI", "Codec", "Decoded", "E2EReceiver", "E2ESender",
     "EncodeError", "MessageInfo", "Parameter", "Reason", "Rejection",
+    "shared_codec",
 ]  # fmt: skip  (= dbc.codec.__all__, tested)
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import re
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -96,6 +97,7 @@ __all__ = [
     "Parameter",
     "Reason",
     "Rejection",
+    "shared_codec",
 ]
 
 
@@ -521,3 +523,16 @@ class Codec:
     ) -> Decoded | Rejection:
         """``decode`` with the values converted to SI."""
         return self._decode_guarded(msg, e2e, check_crc, True)
+
+
+_codecs: dict[bool, Codec] = {}
+_codecs_lock = threading.Lock()
+
+
+def shared_codec(fd: bool = False) -> Codec:
+    """One :class:`Codec` per profile and process: loading a DBC takes about a second, and a Codec
+    holds no per-bus state (E2E state lives in the senders and receivers), so a process's users share it."""
+    with _codecs_lock:
+        if fd not in _codecs:
+            _codecs[fd] = Codec(fd=fd)
+        return _codecs[fd]

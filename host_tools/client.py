@@ -33,7 +33,6 @@ Values are SI (m, m/s, Pa, A); the wire's engineering units are the codec's busi
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
@@ -42,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender, Rejection
+from dbc.codec import Decoded, E2EReceiver, E2ESender, Rejection, shared_codec
 from dbc.ids import HOST_FUNCTIONS, NODES, classify, controller_rx_ids
 from dbc.rxfilter import ECHO_WINDOW_NS, RxPath
 
@@ -66,18 +65,6 @@ __all__ = [
 MODES = ("realtime", "lockstep", "fast")
 BOOT, DISABLED, ENABLED, FAULT = 0, 1, 2, 3  # Feedback/Heartbeat State (the DBC's value table)
 MODE_DISABLED, MODE_SPOOL, MODE_CURRENT = 0, 1, 2  # Command Mode (the DBC's value table)
-
-_codecs: dict[bool, Codec] = {}
-_codec_lock = threading.Lock()
-
-
-def shared_codec(fd: bool = False) -> Codec:
-    """One :class:`dbc.codec.Codec` per profile and process (loading a DBC takes about a second)."""
-    with _codec_lock:
-        if fd not in _codecs:
-            _codecs[fd] = Codec(fd=fd)
-        return _codecs[fd]
-
 
 @dataclass
 class NodeView:

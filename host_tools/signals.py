@@ -18,7 +18,6 @@ Feedback has no device time: its frames are placed at their timestamps since the
 
 from __future__ import annotations
 
-import threading
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -40,18 +39,12 @@ SKIPPED = ("CRC", "Counter", "Tick", "FaultReset")
 #: what a Command contributes: the set-points, and its Mode as ``CommandMode``
 COMMAND_SIGNALS = ("SpoolPositionSetpoint", "CoilCurrentSetpoint")
 
-_codecs: dict[bool, Codec] = {}
-_codec_lock = threading.Lock()
-
 
 def shared_codec(fd: bool = False) -> Codec:
-    """One :class:`dbc.codec.Codec` per profile and process (loading the DBC takes about a second)."""
-    with _codec_lock:
-        if fd not in _codecs:
-            from dbc.codec import Codec
+    """:func:`dbc.codec.shared_codec`, imported on first use (importing this module stays cheap)."""
+    from dbc.codec import shared_codec
 
-            _codecs[fd] = Codec(fd=fd)
-        return _codecs[fd]
+    return shared_codec(fd)
 
 
 def unwrap_tick(newest: int, raw: int, modulo: int, elapsed: float) -> int:
