@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import shutil
 import subprocess
 import sys
@@ -29,8 +28,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import PY, emu_run_cmd, group_port, wait_cpu
+
 ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
 
 RECEIVER = r"""
 import json, sys, time, can, numpy as np
@@ -103,24 +103,8 @@ def proc_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def wait_cpu(p: subprocess.Popen, timeout: float) -> float:
-    """Wait for a child; its user+system CPU seconds (from wait4's rusage)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-        if pid:
-            p.returncode = os.waitstatus_to_exitcode(status)
-            return ru.ru_utime + ru.ru_stime
-        time.sleep(0.05)
-    p.kill()
-    _, status, ru = os.wait4(p.pid, 0)
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return ru.ru_utime + ru.ru_stime
-
-
 def one_run(n: int, seconds: float, rt: bool, tmp: Path, extra: list[str] | None = None) -> dict:
-    group = f"ff01::1b:{os.getpid() & 0xFFFF:x}:{n:x}:{random.randrange(1, 0xFFFF):x}"
-    port = random.randrange(20000, 50000)
+    group, port = group_port(0x1B, n)
     out_rx, out_emu, out_cyc = tmp / f"rx{n}.json", tmp / f"emu{n}.json", tmp / f"cyc{n}.json"
     rx = subprocess.Popen(
         [PY, "-c", RECEIVER, group, str(port), str(seconds + 12), str(out_rx), str(PERIODIC_ID)],
@@ -128,25 +112,7 @@ def one_run(n: int, seconds: float, rt: bool, tmp: Path, extra: list[str] | None
         text=True,
     )
     assert rx.stdout is not None and rx.stdout.readline().strip() == "ready"
-    emu_cmd = [
-        PY,
-        "-m",
-        "emulator",
-        "run",
-        "-q",
-        "-i",
-        "udp_multicast",
-        "-c",
-        group,
-        "--bus-kwargs",
-        f"port={port}",
-        "--nodes",
-        f"1-{n}",
-        "--duration",
-        str(seconds),
-        "--metrics",
-        str(out_emu),
-    ]
+    emu_cmd = emu_run_cmd(group, port, n, "--duration", str(seconds), "--metrics", str(out_emu))
     if rt:
         emu_cmd.append("--rt")
     emu_cmd += extra or []

@@ -12,15 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import can
+from _common import PY, group_port, udp_args
 
 from dbc.ids import frame_id
 from host_tools import traces
@@ -29,24 +28,11 @@ FEEDBACK_1 = frame_id("Feedback", 1)  # the frames sent: node 1's Feedback ID, a
 
 
 def one(fmt: str, seconds: float, tmp: Path) -> dict:
-    group, port = f"ff01::15b:{random.randrange(1, 0xFFFF):x}", random.randrange(40000, 60000)
+    group, port = group_port(0x15B)
     path = tmp / f"k{fmt}"
     err = tmp / f"k{fmt}.err"
     rec = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "host_tools.cli",
-            "record",
-            "-i",
-            "udp_multicast",
-            "-c",
-            group,
-            "--bus-kwargs",
-            f"port={port}",
-            "-o",
-            str(path),
-        ],
+        [PY, "-m", "host_tools.cli", "record", *udp_args(group, port), "-o", str(path)],
         stderr=err.open("w"),
         stdout=subprocess.DEVNULL,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},

@@ -42,8 +42,15 @@ if "--worker" in sys.argv:  # the tree under test goes first on the path (--base
     sys.path.insert(0, sys.argv[sys.argv.index("--worker") + 1])
 else:
     sys.path.insert(0, str(ROOT))
-PY = sys.executable
 CLOCK = time.perf_counter  # wall clock; --baseline workers use thread CPU time
+
+from _common import PY, emu_run_cmd, wait_cpu  # noqa: E402  (after the path set-up above)
+from _common import group_port as _group_port  # noqa: E402
+
+
+def group_port() -> tuple[str, int]:
+    return _group_port(0x7E)
+
 
 DRIVER = r"""
 import json, sys, time, can
@@ -80,18 +87,6 @@ wall = time.monotonic() - t0
 bus.shutdown()
 print(json.dumps({"ticks": ticks, "lost": lost, "wall_s": wall}))
 """
-
-
-def wait_cpu(p: subprocess.Popen) -> float:
-    _, status, ru = os.wait4(p.pid, 0)
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return ru.ru_utime + ru.ru_stime
-
-
-def group_port() -> tuple[str, int]:
-    return f"ff01::7e:{os.getpid() & 0xFFFF:x}:{random.randrange(1, 0xFFFF):x}", random.randrange(
-        20000, 50000
-    )
 
 
 def bus_free(n: int, seconds: float) -> dict:
@@ -143,46 +138,62 @@ def bus_free_commanded(n: int, seconds: float) -> dict:
     return {"nodes": n, "us_per_tick": 1e6 * wall / ticks, "x_realtime": ticks / wall / 1000.0}
 
 
+class _Controller:
+    """The in-process proportional position controller of the fast-mode figures: X* = 0.25 (Y* − Y)
+    clipped to ±0.25 mm, Y* = the first Feedback's Position + 2 mm."""
+
+    def __init__(self) -> None:
+        from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender
+
+        self.codec, self.tx, self.rx, self._decoded = Codec(), E2ESender(), E2EReceiver(3), Decoded
+        self.y = self.tgt = None
+
+    def observe(self, m) -> None:
+        d = self.codec.decode_si(m, self.rx)
+        if isinstance(d, self._decoded) and d.function == "Feedback":
+            self.y = d.signals["Position"]
+            self.tgt = self.y + 2e-3 if self.tgt is None else self.tgt
+
+    def command(self):
+        x = 0.0 if self.y is None else max(-2.5e-4, min(2.5e-4, 0.25 * (self.tgt - self.y)))
+        return self.codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": x},
+                                    self.tx)  # fmt: skip
+
+    def result(self, emu, ticks: int, wall: float) -> dict:
+        err = abs(emu.state(1)["Y"] - self.tgt) if self.tgt is not None else None
+        return {"ticks_per_s": ticks / wall, "x_realtime": ticks / wall / 1000.0, "final_error_m": err,
+                "us_per_tick": 1e6 * wall / ticks}  # fmt: skip
+
+
 def fast_bus_free(seconds: float) -> dict:
     """The closed loop of :func:`fast_virtual` without a bus: ``Emulator(bus=None, mode="fast")``, the
     controller's Command handed to ``step`` and the device's frames taken from its return value."""
-    from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender
     from emulator.api import Emulator
 
-    codec, tx, rx = Codec(), E2ESender(), E2EReceiver(3)
+    ctl = _Controller()
     with Emulator(bus=None, mode="fast") as emu:
-        y = tgt = None
         cmd: list = []
         emu.step(1)
         ticks = 0
         t0 = CLOCK()
         while CLOCK() - t0 < seconds:
             for m in emu.step(1, cmd):
-                d = codec.decode_si(m, rx)
-                if isinstance(d, Decoded) and d.function == "Feedback":
-                    y = d.signals["Position"]
-                    tgt = y + 2e-3 if tgt is None else tgt
+                ctl.observe(m)
             ticks += 1
-            x = 0.0 if y is None else max(-2.5e-4, min(2.5e-4, 0.25 * (tgt - y)))
-            sig = {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": x}
-            cmd = [codec.encode_si("Command", 1, sig, tx)]
+            cmd = [ctl.command()]
         wall = CLOCK() - t0
-        err = abs(emu.state(1)["Y"] - tgt) if tgt is not None else None
-    return {"ticks_per_s": ticks / wall, "x_realtime": ticks / wall / 1000.0, "final_error_m": err,
-            "us_per_tick": 1e6 * wall / ticks}  # fmt: skip
+        return ctl.result(emu, ticks, wall)
 
 
 def fast_virtual(seconds: float) -> dict:
     import can
 
-    from dbc.codec import Codec, Decoded, E2EReceiver, E2ESender
     from emulator.api import Emulator
 
     ch = f"tp-{os.getpid()}-{time.monotonic_ns()}"
-    codec, tx, rx = Codec(), E2ESender(), E2EReceiver(3)
+    ctl = _Controller()
     with Emulator(interface="virtual", channel=ch, mode="fast") as emu:
         bus = can.Bus(interface="virtual", channel=ch)
-        y = tgt = None
         emu.step(1)
         ticks = 0
         t0 = CLOCK()
@@ -190,41 +201,17 @@ def fast_virtual(seconds: float) -> dict:
             emu.step(1)
             ticks += 1
             while (m := bus.recv(0)) is not None:
-                d = codec.decode_si(m, rx)
-                if isinstance(d, Decoded) and d.function == "Feedback":
-                    y = d.signals["Position"]
-                    tgt = y + 2e-3 if tgt is None else tgt
-            x = 0.0 if y is None else max(-2.5e-4, min(2.5e-4, 0.25 * (tgt - y)))
-            bus.send(
-                codec.encode_si("Command", 1, {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": x}, tx)
-            )
+                ctl.observe(m)
+            bus.send(ctl.command())
         wall = CLOCK() - t0
         bus.shutdown()
-        err = abs(emu.state(1)["Y"] - tgt) if tgt is not None else None
-    return {"ticks_per_s": ticks / wall, "x_realtime": ticks / wall / 1000.0, "final_error_m": err,
-            "us_per_tick": 1e6 * wall / ticks}  # fmt: skip
+        return ctl.result(emu, ticks, wall)
 
 
 def lockstep_udp(n: int, seconds: float) -> dict:
     group, port = group_port()
     emu = subprocess.Popen(
-        [
-            PY,
-            "-m",
-            "emulator",
-            "run",
-            "-q",
-            "-i",
-            "udp_multicast",
-            "-c",
-            group,
-            "--bus-kwargs",
-            f"port={port}",
-            "--nodes",
-            f"1-{n}",
-            "--mode",
-            "lockstep",
-        ],
+        emu_run_cmd(group, port, n, "--mode", "lockstep"),
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -257,25 +244,7 @@ def realtime_cpu(n: int, seconds: float, spin: bool = True, root: Path = ROOT) -
     def run(duration: float) -> tuple[float, float, dict]:
         group, port = group_port()
         mfile = Path(f"/tmp/ieha-tp-{os.getpid()}-{n}-{random.randrange(1 << 30)}.json")
-        cmd = [
-            PY,
-            "-m",
-            "emulator",
-            "run",
-            "-q",
-            "-i",
-            "udp_multicast",
-            "-c",
-            group,
-            "--bus-kwargs",
-            f"port={port}",
-            "--nodes",
-            f"1-{n}",
-            "--duration",
-            str(duration),
-            "--metrics",
-            str(mfile),
-        ]
+        cmd = emu_run_cmd(group, port, n, "--duration", str(duration), "--metrics", str(mfile))
         if not spin:
             cmd.append("--no-spin")
         p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
