@@ -16,6 +16,9 @@ so each CLI catches the family once at its top level and a caller of the Python 
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 
 class IEHAError(Exception):
     """Base of every error the project raises on purpose; the message is one line naming what to change."""
@@ -33,3 +36,20 @@ def one_line(e: BaseException) -> str:
     """The first line of an exception's message, or its type's name if it has none."""
     text = str(e).strip()
     return text.splitlines()[0] if text else type(e).__name__
+
+
+def read_toml(
+    path: str | Path, error: type[Exception], where: str, missing: str = "no such file"
+) -> dict[str, Any]:
+    """The table of a TOML file (UTF-8, as TOML says), or ``error("{where}: ...")`` with one line saying
+    why not: ``missing``, cannot read (a folder, no permission, not UTF-8), or not valid TOML."""
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{where}: {missing}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{where}: cannot read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{where}: not valid TOML: {e}") from None

@@ -13,10 +13,11 @@ import math
 import os
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from dbc.errors import read_toml
 
 from .buses import BusSpec, parse_bus_spec, resolve, resolve_args
 from .faults import Fault, load_scenario, parse_cli_fault
@@ -117,45 +118,48 @@ def check_firmware_params(fw: Any, params: Any, nodes: list[int]) -> None:
             raise ValueError(f"--firmware-params (node {node}): {e}") from None
 
 
+def _load_each(p: Any, cls: type, load_one: Any) -> Any:
+    """``p`` as given if None or a ``cls``; a list or tuple entry by entry (one per node); else
+    ``load_one(p)`` (a path)."""
+    if p is None or isinstance(p, cls):
+        return p
+    if isinstance(p, list | tuple):
+        return [_load_each(x, cls, load_one) for x in p]
+    return load_one(p)
+
+
 def load_params(p: Any) -> Any:
     """IEHAParams from an object, a TOML path, or None; ValueError with one line otherwise."""
     from firmware_model.params import IEHAParams, ParamError
 
-    if p is None or isinstance(p, IEHAParams):
-        return p
-    if isinstance(p, list | tuple):
-        return [load_params(x) for x in p]
-    try:
-        return IEHAParams.from_toml(p)
-    except ParamError as e:
-        raise ValueError(f"--params: {e}") from None
+    def one(path: Any) -> IEHAParams:
+        try:
+            return IEHAParams.from_toml(path)
+        except ParamError as e:
+            raise ValueError(f"--params: {e}") from None
+
+    return _load_each(p, IEHAParams, one)
 
 
 def load_firmware_params(p: Any) -> Any:
     """FirmwareParams from an object, a flat TOML file (field = value, SI) or None."""
     from firmware_model.device_params import FirmwareParams
 
-    if p is None or isinstance(p, FirmwareParams):
-        return p
-    if isinstance(p, list | tuple):
-        return [load_firmware_params(x) for x in p]
-    path = Path(p)
-    if path.is_dir():
-        raise ValueError(f"--firmware-params {path}: is a folder, not a TOML file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"--firmware-params {path}: no such file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ValueError(f"--firmware-params {path}: cannot read: {e}") from None
-    names = {f.name for f in dataclasses.fields(FirmwareParams)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"--firmware-params {path}: unknown parameter {unknown[0]!r}")
-    try:
-        return FirmwareParams(**data)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"--firmware-params {path}: {e}") from None
+    def one(path: Any) -> FirmwareParams:
+        path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"--firmware-params {path}: is a folder, not a TOML file")
+        data = read_toml(path, ValueError, f"--firmware-params {path}")
+        names = {f.name for f in dataclasses.fields(FirmwareParams)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"--firmware-params {path}: unknown parameter {unknown[0]!r}")
+        try:
+            return FirmwareParams(**data)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--firmware-params {path}: {e}") from None
+
+    return _load_each(p, FirmwareParams, one)
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:

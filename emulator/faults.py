@@ -26,14 +26,13 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dbc.errors import UsageError
+from dbc.errors import UsageError, read_toml
 
 TX_FAULTS = {
     "drop_feedback": {"probability": 1.0},
@@ -283,14 +282,7 @@ def _check_params(ftype: str, p: dict[str, Any], where: str) -> None:
 def load_scenario(path: str | Path, rate: float = 1000.0) -> tuple[list[Fault], int | None]:
     """(faults, seed or None) from a TOML scenario file; FaultError with a one-line message otherwise."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise FaultError(f"fault scenario {p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise FaultError(f"fault scenario {p}: cannot read: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise FaultError(f"fault scenario {p}: not valid TOML: {e}") from None
+    data = read_toml(p, FaultError, f"fault scenario {p}")
     extra = set(data) - {"seed", "fault"}
     if extra:
         raise FaultError(

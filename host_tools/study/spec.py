@@ -18,12 +18,11 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dbc.errors import UsageError
+from dbc.errors import UsageError, read_toml
 
 from ..controller import Gains
 from .axes import PID_GAINS, TIMING, Axis, apply_point, resolve_key
@@ -98,14 +97,7 @@ def run_id(spec: dict[str, Any]) -> str:
 def load(path: str | Path) -> Study:
     """Read and validate a study file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise StudyError(f"{p}: no such study file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise StudyError(f"{p}: cannot read: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise StudyError(f"{p}: not valid TOML: {e}") from None
+    data = read_toml(p, StudyError, str(p), missing="no such study file")
     return from_dict(data, source=str(p), base_dir=p.resolve().parent, path=p)
 
 
