@@ -189,6 +189,39 @@ def ctl_bus(vchannel):
     bus.shutdown()
 
 
+def _record_burst(channel: str, path, n: int, duration: float):
+    """``host_tools.record.record`` of a burst of ``n`` frames (node 1's Feedback ID, payload = the frame's
+    number, 4 bytes little-endian) sent on a ``virtual`` bus once the recorder has started; (the
+    recorder's result, the trace read back)."""
+    from host_tools import record, traces
+
+    bus = can.Bus(interface="virtual", channel=channel)
+    sender = can.Bus(interface="virtual", channel=channel)
+    started = threading.Event()
+
+    def send():
+        started.wait(2)
+        for i in range(n):
+            sender.send(can.Message(arbitration_id=0x181, data=i.to_bytes(4, "little"), is_extended_id=False))
+
+    th = threading.Thread(target=send)
+    th.start()
+    try:
+        r = record.record(bus, path, traces.TraceHeader.new(bus={"interface": "virtual"}), max_frames=n,
+                          on_start=started.set, duration=duration)  # fmt: skip
+    finally:
+        th.join()
+        bus.shutdown()
+        sender.shutdown()
+    return r, traces.load(path)
+
+
+@pytest.fixture
+def record_burst(vchannel):
+    """:func:`_record_burst` on this test's own ``virtual`` channel: ``record_burst(path, n, duration)``."""
+    return lambda path, n, duration: _record_burst(vchannel, path, n, duration)
+
+
 def make_lockstep_trace(path, n: int = 300, params=None, seed: int = 7, enable_at: int = 60, faults=None):
     """A lockstep trace as ``ieha-emu --mode lockstep`` + a time master would record it, built bus-free:
     Command then SYNC each tick, the Engine's answer to each SYNC right after it. The spool command is a

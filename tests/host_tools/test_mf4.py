@@ -62,34 +62,11 @@ def test_mf4_written_by_asammdf_directly(tmp_path):
     assert traces.load(path, check_header=False).header is None  # no sidecar: a trace from another tool
 
 
-def test_record_to_mf4(vchannel, tmp_path):
+def test_record_to_mf4(record_burst, tmp_path):
     """``ieha-ctl record -o x.mf4``'s recorder: the frames of the bus in an MF4 file, then read back."""
-    import threading
-
-    from host_tools import record
-
-    bus = can.Bus(interface="virtual", channel=vchannel)
-    sender = can.Bus(interface="virtual", channel=vchannel)
-    path = tmp_path / "rec.mf4"
-    started = threading.Event()
     n = 2000
-
-    def send():
-        started.wait(2)
-        for i in range(n):
-            sender.send(can.Message(arbitration_id=0x181, data=i.to_bytes(4, "little"), is_extended_id=False))
-
-    th = threading.Thread(target=send)
-    th.start()
-    try:
-        r = record.record(bus, path, traces.TraceHeader.new(bus={"interface": "virtual"}), max_frames=n,
-                          on_start=started.set, duration=60)  # fmt: skip
-    finally:
-        th.join()
-        bus.shutdown()
-        sender.shutdown()
+    r, tr = record_burst(tmp_path / "rec.mf4", n, duration=60)
     assert r["frames"] == n
-    tr = traces.load(path)
     assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
     assert tr.header.complete and tr.header.frames == n
 

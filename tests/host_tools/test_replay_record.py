@@ -79,35 +79,10 @@ def test_refresh_e2e_keeps_a_looped_trace_acceptable():
     assert rejections([ref(m) for m in looped]) == 0
 
 
-def test_record_captures_a_burst_and_closes_the_file(vchannel, tmp_path):
-    bus = can.Bus(interface="virtual", channel=vchannel)
-    sender = can.Bus(interface="virtual", channel=vchannel)
-    path = tmp_path / "rec.blf"
-    started = threading.Event()
+def test_record_captures_a_burst_and_closes_the_file(record_burst, tmp_path):
     n = 20000
-
-    def send():
-        started.wait(2)
-        for i in range(n):
-            sender.send(can.Message(arbitration_id=0x181, data=i.to_bytes(4, "little"), is_extended_id=False))
-
-    th = threading.Thread(target=send)
-    th.start()
-    try:
-        r = record.record(
-            bus,
-            path,
-            traces.TraceHeader.new(bus={"interface": "virtual"}),
-            max_frames=n,
-            on_start=started.set,
-            duration=30,
-        )
-    finally:
-        th.join()
-        bus.shutdown()
-        sender.shutdown()
+    r, tr = record_burst(tmp_path / "rec.blf", n, duration=30)
     assert r["frames"] == n
-    tr = traces.load(path)
     assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
     assert tr.header.complete and tr.header.frames == n
 
