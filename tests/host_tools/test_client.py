@@ -3,6 +3,7 @@ enable, fault and FaultReset, E2E rejections counted, and the acceptance filter 
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import random
@@ -35,70 +36,70 @@ def _open(where: dict) -> can.BusABC:
     return can.Bus(interface=where["interface"], channel=where["channel"], **where.get("bus_kwargs", {}))
 
 
+@contextlib.contextmanager
+def _running(where: dict, *, buses: int = 1, **kw):
+    """An Emulator(**kw) on ``where`` and ``buses`` robot-side buses on it, shut down afterwards."""
+    with Emulator(**kw, **where) as emu:
+        opened = [_open(where) for _ in range(buses)]
+        try:
+            yield emu, *opened
+        finally:
+            for b in opened:
+                b.shutdown()
+
+
 def test_lockstep_enable_and_feedback_tick_is_k():
     where = _virtual()
-    with Emulator(mode="lockstep", nodes=[1, 2], seed=3, **where) as emu:
-        bus = _open(where)
-        try:
-            cli = IEHAClient(bus, (1, 2), emulator=emu)
-            cli.enable()
-            assert all(cli.state(n) == ENABLED for n in (1, 2))
-            for _ in range(20):
-                for n in (1, 2):
-                    cli.spool(n, 1e-5)
-                k = cli.sync_counter  # the SyncCounter this step sends = the device tick it runs
-                fb = cli.step()
-                for n in (1, 2):
-                    assert fb[n]["Tick"] == k % cli.tick_modulo and fb[n]["State"] == ENABLED
-            assert emu.tick == cli.sync_counter
-            assert cli.rejections == {} and cli.foreign == 0
-            assert emu.counters["rx.command"] == cli.sent  # every Command arrived and passed the device's E2E
-        finally:
-            bus.shutdown()
+    with _running(where, mode="lockstep", nodes=[1, 2], seed=3) as (emu, bus):
+        cli = IEHAClient(bus, (1, 2), emulator=emu)
+        cli.enable()
+        assert all(cli.state(n) == ENABLED for n in (1, 2))
+        for _ in range(20):
+            for n in (1, 2):
+                cli.spool(n, 1e-5)
+            k = cli.sync_counter  # the SyncCounter this step sends = the device tick it runs
+            fb = cli.step()
+            for n in (1, 2):
+                assert fb[n]["Tick"] == k % cli.tick_modulo and fb[n]["State"] == ENABLED
+        assert emu.tick == cli.sync_counter
+        assert cli.rejections == {} and cli.foreign == 0
+        assert emu.counters["rx.command"] == cli.sent  # every Command arrived and passed the device's E2E
 
 
 def test_fault_and_reset_with_a_rising_edge():
     where = _virtual()
-    with Emulator(mode="lockstep", seed=1, **where) as emu:
-        bus = _open(where)
-        try:
-            cli = IEHAClient(bus, (1,), emulator=emu)
-            cli.enable()
-            for _ in range(300):  # no Commands: the device's watchdog trips
-                cli.step()
-                if cli.state(1) == FAULT:
-                    break
-            assert cli.state(1) == FAULT
-            cli.step(150)  # the Heartbeat that names the fault
-            assert cli.fault_code(1) == 1 and cli.links[1].fault_code == 1  # COMMAND_TIMEOUT
-            for _ in range(5):  # FaultReset held high without a rising edge clears nothing
-                cli.disable(1, fault_reset=False)
-                cli.step()
-            assert cli.state(1) == FAULT
-            ticks = cli.reset_fault()
-            assert cli.state(1) == DISABLED and ticks >= 3
-            cli.enable()
-            assert cli.state(1) == ENABLED
-        finally:
-            bus.shutdown()
+    with _running(where, mode="lockstep", seed=1) as (emu, bus):
+        cli = IEHAClient(bus, (1,), emulator=emu)
+        cli.enable()
+        for _ in range(300):  # no Commands: the device's watchdog trips
+            cli.step()
+            if cli.state(1) == FAULT:
+                break
+        assert cli.state(1) == FAULT
+        cli.step(150)  # the Heartbeat that names the fault
+        assert cli.fault_code(1) == 1 and cli.links[1].fault_code == 1  # COMMAND_TIMEOUT
+        for _ in range(5):  # FaultReset held high without a rising edge clears nothing
+            cli.disable(1, fault_reset=False)
+            cli.step()
+        assert cli.state(1) == FAULT
+        ticks = cli.reset_fault()
+        assert cli.state(1) == DISABLED and ticks >= 3
+        cli.enable()
+        assert cli.state(1) == ENABLED
 
 
 def test_e2e_rejections_are_counted_by_reason():
     where = _virtual()
-    with Emulator(mode="lockstep", seed=2, **where) as emu:
-        bus = _open(where)
-        try:
-            cli = IEHAClient(bus, (1,), emulator=emu)
-            cli.wait_booted()
-            emu.inject("corrupt_crc", node=1, at_tick=emu.tick, duration_ticks=2, function="Feedback")
-            cli.step(2, feedback=False)
-            n_fb = cli.links[1].fb_count
-            fb = cli.step()[1]  # the next one passes (counter step 3 <= max_delta)
-            assert fb["Tick"] == (cli.sync_counter - 1) % cli.tick_modulo
-            assert cli.rejections == {"crc": 2} and cli.links[1].rejections == {"crc": 2}
-            assert cli.links[1].fb_count == n_fb + 1
-        finally:
-            bus.shutdown()
+    with _running(where, mode="lockstep", seed=2) as (emu, bus):
+        cli = IEHAClient(bus, (1,), emulator=emu)
+        cli.wait_booted()
+        emu.inject("corrupt_crc", node=1, at_tick=emu.tick, duration_ticks=2, function="Feedback")
+        cli.step(2, feedback=False)
+        n_fb = cli.links[1].fb_count
+        fb = cli.step()[1]  # the next one passes (counter step 3 <= max_delta)
+        assert fb["Tick"] == (cli.sync_counter - 1) % cli.tick_modulo
+        assert cli.rejections == {"crc": 2} and cli.links[1].rejections == {"crc": 2}
+        assert cli.links[1].fb_count == n_fb + 1
 
 
 def test_frames_only_client_drives_a_bus_free_emulator():
@@ -128,34 +129,29 @@ def test_foreign_flood_on_udp_multicast(accept_filter):
     where = _udp()
     ticks, burst = 200, 50
     ids = _foreign_ids(ticks * burst, seed=11)
-    with Emulator(mode="lockstep", seed=5, **where) as emu:
-        bus, flood = _open(where), _open(where)
-        try:
-            cli = IEHAClient(bus, (1,), emulator=emu, accept_filter=accept_filter)
-            assert (cli.rx.method if cli.rx else None) == ("datagram" if accept_filter else None)
-            cli.enable()
-            start = cli.links[1].fb_count
-            for k in range(ticks):
-                for aid in ids[k * burst:(k + 1) * burst]:
-                    flood.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
-                cli.spool(1, 0.0)
-                expect = cli.sync_counter % cli.tick_modulo
-                assert cli.step()[1]["Tick"] == expect
-            cli.poll(0.5)  # the last burst's frames, wherever they are
-            assert cli.links[1].fb_count - start == ticks and cli.state(1) == ENABLED
-            assert cli.rejections == {}
-            dropped = socket_drops(bus) or 0  # a full receive buffer (a loaded machine)
-            if accept_filter:  # every foreign datagram dropped before decoding, our own echoes recognised
-                assert cli.foreign == 0
-                assert len(ids) - dropped <= cli.rx.discarded <= len(ids)
-                assert cli.rx.own_echo >= cli.sent + cli.sync_counter - dropped
-            else:  # all reached the client; counted foreign unless robot-side (another node's Command)
-                robot = sum(1 for i in ids if (c := classify(i)) and c[0] in HOST_FUNCTIONS)
-                assert 0 < robot < len(ids)
-                assert len(ids) - robot - dropped <= cli.foreign <= len(ids) - robot
-        finally:
-            bus.shutdown()
-            flood.shutdown()
+    with _running(where, mode="lockstep", seed=5, buses=2) as (emu, bus, flood):
+        cli = IEHAClient(bus, (1,), emulator=emu, accept_filter=accept_filter)
+        assert (cli.rx.method if cli.rx else None) == ("datagram" if accept_filter else None)
+        cli.enable()
+        start = cli.links[1].fb_count
+        for k in range(ticks):
+            for aid in ids[k * burst:(k + 1) * burst]:
+                flood.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+            cli.spool(1, 0.0)
+            expect = cli.sync_counter % cli.tick_modulo
+            assert cli.step()[1]["Tick"] == expect
+        cli.poll(0.5)  # the last burst's frames, wherever they are
+        assert cli.links[1].fb_count - start == ticks and cli.state(1) == ENABLED
+        assert cli.rejections == {}
+        dropped = socket_drops(bus) or 0  # a full receive buffer (a loaded machine)
+        if accept_filter:  # every foreign datagram dropped before decoding, our own echoes recognised
+            assert cli.foreign == 0
+            assert len(ids) - dropped <= cli.rx.discarded <= len(ids)
+            assert cli.rx.own_echo >= cli.sent + cli.sync_counter - dropped
+        else:  # all reached the client; counted foreign unless robot-side (another node's Command)
+            robot = sum(1 for i in ids if (c := classify(i)) and c[0] in HOST_FUNCTIONS)
+            assert 0 < robot < len(ids)
+            assert len(ids) - robot - dropped <= cli.foreign <= len(ids) - robot
 
 
 def test_track_on_udp_multicast_filters_a_foreign_flood():
@@ -202,20 +198,16 @@ def test_fast_mode_on_udp_multicast_latches_each_command_in_its_tick(accept_filt
     """Fast mode steps the emulator itself: the Command sent before step k drives tick k, and with the filter
     every own frame udp_multicast loops back is recognised as ours (none decoded, none counted foreign)."""
     where = _udp()
-    with Emulator(mode="fast", seed=7, **where) as emu:
-        bus = _open(where)
-        try:
-            cli = IEHAClient(bus, (1,), emulator=emu, accept_filter=accept_filter)
-            cli.enable()
-            for k in range(60):
-                x = (k % 7 - 3) * 1e-5
-                cli.spool(1, x)
-                fb = cli.step()[1]
-                assert fb["Tick"] == (emu.tick - 1) % cli.tick_modulo
-                assert emu.state(1)["drive_setpoint"] == pytest.approx(x, abs=1e-8)
-            cli.poll(0.2)
-            assert cli.foreign == 0 and cli.rejections == {}
-            if accept_filter:
-                assert cli.rx.own_echo == cli.sent + cli.sync_counter - (socket_drops(bus) or 0)
-        finally:
-            bus.shutdown()
+    with _running(where, mode="fast", seed=7) as (emu, bus):
+        cli = IEHAClient(bus, (1,), emulator=emu, accept_filter=accept_filter)
+        cli.enable()
+        for k in range(60):
+            x = (k % 7 - 3) * 1e-5
+            cli.spool(1, x)
+            fb = cli.step()[1]
+            assert fb["Tick"] == (emu.tick - 1) % cli.tick_modulo
+            assert emu.state(1)["drive_setpoint"] == pytest.approx(x, abs=1e-8)
+        cli.poll(0.2)
+        assert cli.foreign == 0 and cli.rejections == {}
+        if accept_filter:
+            assert cli.rx.own_echo == cli.sent + cli.sync_counter - (socket_drops(bus) or 0)
