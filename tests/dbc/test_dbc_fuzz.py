@@ -35,6 +35,23 @@ def fix_crc(codec: Codec, aid: int, data: bytes) -> bytes:
     return bytes([codec.crc.frame_crc(aid, data)]) + data[1:]
 
 
+def _any_frame(fd: bool, aid: int, payload: bytes, good_crc: bool, with_rx: bool, crc_reason: bool, **msg_kw):
+    """Decode one frame of the profile (its CRC made right if ``good_crc``): never an exception, and the
+    rejection reason is unknown_id / wrong_dlc where those apply (``crc_reason``: then crc for a bad CRC)."""
+    codec = CODECS[fd]
+    if good_crc:
+        payload = fix_crc(codec, aid, payload)
+    msg = can.Message(arbitration_id=aid, data=payload, is_extended_id=False, **msg_kw)
+    res = check(codec, msg, RX[fd] if with_rx else None)
+    info = codec.by_id.get(aid)
+    if info is None:
+        assert res.reason == "unknown_id"
+    elif len(payload) != info.length:
+        assert res.reason == "wrong_dlc"
+    elif crc_reason and info.e2e and not good_crc and payload[0] != codec.crc.frame_crc(aid, payload):
+        assert res.reason == "crc"
+
+
 ids = st.one_of(st.integers(0, 0x7FF), st.sampled_from(sorted(CODECS[False].by_id)))
 
 
@@ -42,18 +59,7 @@ ids = st.one_of(st.integers(0, 0x7FF), st.sampled_from(sorted(CODECS[False].by_i
 @given(ids, st.integers(0, 8), st.data(), st.booleans(), st.booleans(), st.booleans())
 def test_classic_any_frame(aid, n, data, good_crc, with_rx, fd_flag):
     payload = data.draw(st.binary(min_size=n, max_size=n))
-    codec = CODECS[False]
-    if good_crc:
-        payload = fix_crc(codec, aid, payload)
-    msg = can.Message(arbitration_id=aid, data=payload, is_extended_id=False, is_fd=fd_flag)
-    res = check(codec, msg, RX[False] if with_rx else None)
-    info = codec.by_id.get(aid)
-    if info is None:
-        assert res.reason == "unknown_id"
-    elif n != info.length:
-        assert res.reason == "wrong_dlc"
-    elif info.e2e and not good_crc and payload[0] != codec.crc.frame_crc(aid, payload):
-        assert res.reason == "crc"
+    _any_frame(False, aid, payload, good_crc, with_rx, crc_reason=True, is_fd=fd_flag)
 
 
 fd_ids = st.one_of(st.integers(0, 0x7FF), st.sampled_from(sorted(CODECS[True].by_id)))
@@ -69,16 +75,7 @@ fd_ids = st.one_of(st.integers(0, 0x7FF), st.sampled_from(sorted(CODECS[True].by
 )
 def test_fd_any_frame(aid, n, data, good_crc, with_rx):
     payload = data.draw(st.binary(min_size=n, max_size=n))
-    codec = CODECS[True]
-    if good_crc:
-        payload = fix_crc(codec, aid, payload)
-    msg = can.Message(arbitration_id=aid, data=payload, is_extended_id=False, is_fd=True, bitrate_switch=True)
-    res = check(codec, msg, RX[True] if with_rx else None)
-    info = codec.by_id.get(aid)
-    if info is None:
-        assert res.reason == "unknown_id"
-    elif n != info.length:
-        assert res.reason == "wrong_dlc"
+    _any_frame(True, aid, payload, good_crc, with_rx, crc_reason=False, is_fd=True, bitrate_switch=True)
 
 
 @settings(max_examples=200, deadline=None)
