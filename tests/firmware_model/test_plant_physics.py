@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -158,17 +154,8 @@ print(json.dumps({k: getattr(s, k).tolist() for k in ("Y", "E", "P_A", "P_B", "X
 """
 
 
-def test_same_code_runs_without_jit(params):
-    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
-    out = subprocess.run(
-        [sys.executable, "-c", _NOJIT_SCRIPT],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=300,
-    )
-    nojit = json.loads(out.stdout)
+def test_same_code_runs_without_jit(params, run_without_jit):
+    nojit = run_without_jit(_NOJIT_SCRIPT)
     pl = Plant([params, params.replace(C_in=1e-12)])
     for _ in range(25):
         pl.step([DriveMode.SPOOL_POSITION, DriveMode.COIL_CURRENT], [params.E_max, 0.2], [0.0, 10.0])

@@ -8,11 +8,7 @@ checked here: no state value (and no piston radius) is ever subnormal.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -103,19 +99,10 @@ print(json.dumps({"subnormal": sub, "st": pl._st.tolist()}))
 """
 
 
-def test_flush_also_without_jit(params):
+def test_flush_also_without_jit(params, run_without_jit):
     """The flush is plain Python too: the interpreted kernel reaches rest without subnormals, as compiled."""
     n = 700
-    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
-    out = subprocess.run(
-        [sys.executable, "-c", _NOJIT_SCRIPT.replace("range(N)", f"range({n})")],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=300,
-    )
-    res = json.loads(out.stdout)
+    res = run_without_jit(_NOJIT_SCRIPT.replace("range(N)", f"range({n})"))
     assert res["subnormal"] is False
     pl = Plant(params, 2)
     for k in range(n):
