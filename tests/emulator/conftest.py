@@ -28,10 +28,20 @@ def unique_udp() -> tuple[str, int]:
     return f"ff01::1e:{pid:x}:{rnd:x}:{n:x}", port
 
 
+def udp_args(group: str, port: int) -> list[str]:
+    """``ieha-emu``'s bus options for a udp_multicast group and port."""
+    return ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
+
+
+def emu_run(*args: str) -> list[str]:
+    """The command line of ``ieha-emu run`` with ``args`` (this interpreter, ``-m emulator``)."""
+    return [PY, "-m", "emulator", "run", *args]
+
+
 @pytest.fixture
 def udp_bus_args():
     group, port = unique_udp()
-    return ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"], group, port
+    return udp_args(group, port), group, port
 
 
 @pytest.fixture

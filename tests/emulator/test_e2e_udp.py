@@ -12,7 +12,7 @@ import pytest
 
 from emulator.sim import replay_commands
 
-from .conftest import PY, ROOT
+from .conftest import ROOT, emu_run
 from .helpers import PositionLaw
 
 pytestmark = pytest.mark.e2e
@@ -36,7 +36,7 @@ def test_realtime_closed_loop_tracks_a_step_then_sigterm(procs, udp_bus_args, tm
     metrics = tmp_path / "m.json"
     bus = open_bus(group, port)
     try:
-        emu = procs([PY, "-m", "emulator", "run", *args, "--nodes", "1", "--metrics", str(metrics)])
+        emu = procs(emu_run(*args, "--nodes", "1", "--metrics", str(metrics)))
         ctl = PositionLaw()
         wait_for_feedback(bus, ctl)
         first_line = emu.stderr.readline()
@@ -81,21 +81,7 @@ def test_realtime_tick_count_and_drift(procs, udp_bus_args, tmp_path):
     metrics, csv = tmp_path / "m.json", tmp_path / "t.csv"
     bus = open_bus(group, port)
     try:
-        emu = procs(
-            [
-                PY,
-                "-m",
-                "emulator",
-                "run",
-                *args,
-                "--duration",
-                "3",
-                "--metrics",
-                str(metrics),
-                "--csv",
-                str(csv),
-            ]
-        )
+        emu = procs(emu_run(*args, "--duration", "3", "--metrics", str(metrics), "--csv", str(csv)))
         stamps = []
         end = time.monotonic() + 40
         while emu.poll() is None and time.monotonic() < end:
@@ -131,7 +117,7 @@ def test_lockstep_across_processes_replays_bit_exactly_in_process(procs, udp_bus
     bus = open_bus(group, port)
     sent, fb = [], []
     try:
-        procs([PY, "-m", "emulator", "run", *args, "--mode", "lockstep", "--seed", "11"])
+        procs(emu_run(*args, "--mode", "lockstep", "--seed", "11"))
         ctl = PositionLaw()
         # Handshake: SYNCs until one is answered. The emulator was not listening for the first few (lost);
         # every SYNC it did see produced exactly one Feedback, so after a quiet moment the number of
@@ -214,7 +200,7 @@ def test_garbage_on_the_bus_does_not_disturb_a_closed_loop(procs, udp_bus_args, 
 
     fuzzer = threading.Thread(target=fuzz, daemon=True)
     try:
-        emu = procs([PY, "-m", "emulator", "run", *args, "--metrics", str(metrics)])
+        emu = procs(emu_run(*args, "--metrics", str(metrics)))
         ctl = PositionLaw()
         wait_for_feedback(bus, ctl)
         fuzzer.start()
@@ -255,37 +241,18 @@ def test_garbage_on_the_bus_does_not_disturb_a_closed_loop(procs, udp_bus_args, 
 
 def test_two_buses_in_one_process_and_per_tick_csv(procs, tmp_path):
     """--bus adds a second bus with its own nodes; --csv writes one row per tick."""
-    from .conftest import unique_udp
+    from .conftest import udp_args, unique_udp
 
     (g1, p1), (g2, p2) = unique_udp(), unique_udp()
     csv = tmp_path / "ticks.csv"
     metrics = tmp_path / "m.json"
     a, b = open_bus(g1, p1), open_bus(g2, p2)
     try:
+        second = f"interface=udp_multicast,channel={g2},port={p2},nodes=2;3"
         emu = procs(
-            [
-                PY,
-                "-m",
-                "emulator",
-                "run",
-                "-i",
-                "udp_multicast",
-                "-c",
-                g1,
-                "--bus-kwargs",
-                f"port={p1}",
-                "--nodes",
-                "1",
-                "--bus",
-                f"interface=udp_multicast,channel={g2},port={p2},nodes=2;3",
-                "--duration",
-                "1.5",
-                "--csv",
-                str(csv),
-                "--metrics",
-                str(metrics),
-            ]
-        )
+            emu_run(*udp_args(g1, p1), "--nodes", "1", "--bus", second, "--duration", "1.5",
+                    "--csv", str(csv), "--metrics", str(metrics))
+        )  # fmt: skip
         seen = {g1: set(), g2: set()}
         end = time.monotonic() + 40
         while emu.poll() is None and time.monotonic() < end:
@@ -312,7 +279,7 @@ def test_rt_reports_what_was_granted_and_refused(procs, udp_bus_args):
 
     args, _, _ = udp_bus_args
     p = subprocess.run(
-        [PY, "-m", "emulator", "run", *args, "--rt", "--duration", "0.5", "--json"],
+        emu_run(*args, "--rt", "--duration", "0.5", "--json"),
         capture_output=True,
         text=True,
         timeout=120,
