@@ -16,16 +16,10 @@ from dbc import bus as B
 
 
 @pytest.fixture
-def clean(monkeypatch, tmp_path):
+def clean(no_can_config, monkeypatch, tmp_path):
     """No python-can configuration (env, files, can.rc) and no vcan0; returns a config file to fill in."""
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(var, raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path))
-    monkeypatch.setattr(can, "rc", {})
-    canrc = tmp_path / "canrc"
-    monkeypatch.setattr(can.util, "CONFIG_FILES", [str(canrc)])
     monkeypatch.setattr(B, "VCAN_SYSFS", str(tmp_path / "no-vcan0"))
-    return canrc
+    return no_can_config
 
 
 def _args(*argv: str) -> argparse.Namespace:

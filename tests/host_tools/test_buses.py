@@ -16,13 +16,8 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 @pytest.fixture
-def no_config(monkeypatch, tmp_path):
+def no_config(no_can_config):
     """No python-can configuration: no env vars, no config files, no can.rc."""
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(var, raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path))
-    monkeypatch.setattr(can, "rc", {})
-    monkeypatch.setattr(can.util, "CONFIG_FILES", [])
 
 
 def test_default_is_udp_multicast_without_vcan0(no_config, monkeypatch):
