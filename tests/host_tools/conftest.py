@@ -191,8 +191,9 @@ def ctl_bus(vchannel):
 
 def _record_burst(channel: str, path, n: int, duration: float):
     """``host_tools.record.record`` of a burst of ``n`` frames (node 1's Feedback ID, payload = the frame's
-    number, 4 bytes little-endian) sent on a ``virtual`` bus once the recorder has started; (the
-    recorder's result, the trace read back)."""
+    number, 4 bytes little-endian) sent on a ``virtual`` bus once the recorder has started: the recorder
+    counted ``n``, and the trace read back holds frames 0..n-1 in order under a complete header of ``n``.
+    Returns the trace."""
     from host_tools import record, traces
 
     bus = can.Bus(interface="virtual", channel=channel)
@@ -213,7 +214,11 @@ def _record_burst(channel: str, path, n: int, duration: float):
         th.join()
         bus.shutdown()
         sender.shutdown()
-    return r, traces.load(path)
+    assert r["frames"] == n
+    tr = traces.load(path)
+    assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
+    assert tr.header.complete and tr.header.frames == n
+    return tr
 
 
 @pytest.fixture

@@ -64,11 +64,7 @@ def test_mf4_written_by_asammdf_directly(tmp_path):
 
 def test_record_to_mf4(record_burst, tmp_path):
     """``ieha-ctl record -o x.mf4``'s recorder: the frames of the bus in an MF4 file, then read back."""
-    n = 2000
-    r, tr = record_burst(tmp_path / "rec.mf4", n, duration=60)
-    assert r["frames"] == n
-    assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
-    assert tr.header.complete and tr.header.frames == n
+    record_burst(tmp_path / "rec.mf4", 2000, duration=60)  # asserts every frame arrived, in order
 
 
 def test_trace_commands_read_mf4(capsys, lockstep_factory, tmp_path):

@@ -80,11 +80,7 @@ def test_refresh_e2e_keeps_a_looped_trace_acceptable():
 
 
 def test_record_captures_a_burst_and_closes_the_file(record_burst, tmp_path):
-    n = 20000
-    r, tr = record_burst(tmp_path / "rec.blf", n, duration=30)
-    assert r["frames"] == n
-    assert [int.from_bytes(m.data, "little") for m in tr.frames] == list(range(n))
-    assert tr.header.complete and tr.header.frames == n
+    record_burst(tmp_path / "rec.blf", 20000, duration=30)  # asserts every frame arrived, in order
 
 
 def test_record_stops_on_event_and_idle(vchannel, tmp_path):
