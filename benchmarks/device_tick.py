@@ -64,7 +64,7 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
 
     from dbc import Codec, E2EReceiver, E2ESender
     from firmware_model.device import DeviceBatch, NodeInput
-    from firmware_model.params import IEHAParams
+    from firmware_model.plant_params import IEHAParams
 
     nodes = list(range(1, n + 1))
     dev = DeviceBatch(nodes, IEHAParams(), seed=1)

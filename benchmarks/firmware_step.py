@@ -59,10 +59,10 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
 
     from firmware_model import _firmware_kernel as K
     from firmware_model.device import DeviceBatch, NodeInput
-    from firmware_model.device_params import ActuatorLimits
     from firmware_model.firmware import FirmwareBatch
-    from firmware_model.params import IEHAParams
+    from firmware_model.firmware_params import ActuatorLimits
     from firmware_model.plant import Plant
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.types import DeviceState
 
     p = IEHAParams()

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         out = summary(rows, parts[0]["design"], [la for p in parts for la in p["load_average"]])
         print(json.dumps(out) if a.json else "\n".join(f"{k}: {v}" for k, v in out.items() if k != "rows"))
         return 0
-    from firmware_model.params import IEHAParams
+    from firmware_model.plant_params import IEHAParams
     from host_tools.identify import core, design
 
     base = IEHAParams()

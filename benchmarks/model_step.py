@@ -40,8 +40,8 @@ import reference_kernel
 import reference_model
 
 from firmware_model import _kernel as K
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant, simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 

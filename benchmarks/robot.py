@@ -211,8 +211,8 @@ def scaling(counts: tuple[int, ...], ticks: int, repeats: int) -> dict:
 
     from dbc.codec import Codec, E2ESender
     from emulator.engine import Engine
-    from firmware_model.params import IEHAParams
     from firmware_model.plant import Plant
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.types import DriveMode
 
     codec, rows = Codec(), []

@@ -278,8 +278,8 @@ def plant_batch(n: int, seconds: float) -> dict:
     tick at n nodes is compared with (issue 11: the glue around the plant should cost little)."""
     import numpy as np
 
-    from firmware_model.params import IEHAParams
     from firmware_model.plant import Plant
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.types import DriveMode
 
     plant = Plant(IEHAParams(), n)

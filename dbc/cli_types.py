@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import NoReturn
 
-from .bus import BIT_RATE_RANGE, DATA_BIT_RATE_RANGE, parse_nodes
+from .transport import BIT_RATE_RANGE, DATA_BIT_RATE_RANGE, parse_nodes
 
 __all__ = [
     "EXIT_USAGE",

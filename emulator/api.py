@@ -42,10 +42,10 @@ import can
 
 from dbc.errors import IEHAError, UsageError
 
-from .app import Run, RunConfig, default_margin_us, load_firmware_params, load_params, validate_config
 from .buses import BusSpec, resolve
 from .faults import Fault, check_force, load_scenario, make_fault
 from .process_run import ProcessRun, bus_layout, command_line
+from .run import Run, RunConfig, default_margin_us, load_firmware_params, load_params, validate_config
 
 
 def _count(v: Any, name: str) -> int:

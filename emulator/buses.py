@@ -1,11 +1,10 @@
-"""The emulator's buses: the shared bus options of :mod:`dbc.bus`, plus which nodes each bus hosts.
+"""The emulator's own side of a bus: which nodes each bus hosts (``--bus …,nodes=5-8``).
 
 Choosing and opening a bus (python-can flags, configuration precedence, the interface-local default
-``udp_multicast`` group) is :mod:`dbc.bus`, shared with ``ieha-ctl`` so the two sides meet without options;
-its names are re-exported here. The emulator's own: a :class:`BusSpec` carries the nodes hosted on it,
-and ``--bus`` adds further buses, each with its nodes. Keeping a bus alive (a lost bus, reopening with
-back-off) is the runner's (:mod:`emulator.runner`). Tests patch ``dbc.bus`` (``VCAN_SYSFS``,
-``python_can_config``), where the resolution runs.
+``udp_multicast`` group) is :mod:`dbc.transport`, shared with ``ieha-ctl`` so the two sides meet without
+options; import it from there. Here: a :class:`BusSpec` that carries the nodes hosted on it, the
+``resolve`` functions that add them, and the ``--bus`` text. Keeping a bus alive (a lost bus, reopening
+with back-off) is the runner's (:mod:`emulator.runner`).
 """
 
 from __future__ import annotations
@@ -16,19 +15,18 @@ from typing import Any
 
 from can.util import cast_from_string
 
-from dbc import bus as _shared
-from dbc.bus import *  # noqa: F403  (re-export: every shared bus name is also emulator.buses')
+from dbc import transport as _shared
 
 
 @dataclass
 class BusSpec(_shared.BusSpec):
-    """A :class:`dbc.bus.BusSpec` and the nodes hosted on this bus (None: the run's ``--nodes``)."""
+    """A :class:`dbc.transport.BusSpec` and the nodes hosted on this bus (None: the run's ``--nodes``)."""
 
     nodes: list[int] | None = None
 
 
 def resolve(*args: Any, nodes: list[int] | None = None, **kwargs: Any) -> BusSpec:
-    """:func:`dbc.bus.resolve` (command line > python-can configuration > project default), with nodes."""
+    """:func:`dbc.transport.resolve` (command line > python-can config > project default), with nodes."""
     return BusSpec(**vars(_shared.resolve(*args, **kwargs)), nodes=nodes)
 
 

@@ -42,8 +42,8 @@ def _workers(text: str) -> int | str:
 
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
-    """python-can's bus options (shared with ``ieha-ctl``, :mod:`dbc.bus`) and the emulator's ``--bus``."""
-    from .buses import add_bus_arguments
+    """python-can's bus options (shared with ``ieha-ctl``: :mod:`dbc.transport`), the emulator's ``--bus``."""
+    from dbc.transport import add_bus_arguments
 
     g = add_bus_arguments(p)
     g.add_argument(
@@ -196,7 +196,7 @@ def _outputs(args: argparse.Namespace) -> None:
 
 
 def _build_run(args: argparse.Namespace):
-    from .app import build_run
+    from .run import build_run
 
     _outputs(args)
     return build_run(args)
@@ -249,7 +249,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _report(args: argparse.Namespace, summary: dict, code: int, log) -> int:
     """The end of a run, one process or several: --metrics JSON, then the summary (--json or lines)."""
-    from .app import Run
+    from .run import Run
 
     if args.metrics:
         from .metrics import write_json
@@ -273,7 +273,7 @@ def _report(args: argparse.Namespace, summary: dict, code: int, log) -> int:
 
 def cmd_run_workers(args: argparse.Namespace) -> int:
     """``--workers``: the buses in several processes (:mod:`emulator.workers`)."""
-    from .app import config_from_args
+    from .run import config_from_args
     from .workers import resolve_workers, run_workers
 
     cfg = _options(config_from_args, args)

@@ -33,8 +33,9 @@ from pathlib import Path
 from typing import Any
 
 from dbc.errors import IEHAError, UsageError, one_line
+from dbc.transport import BusError
 
-from .buses import BusError, resolve_args
+from .buses import resolve_args
 
 EXIT_RUNTIME = 1  # an error, or a representative run that missed the expectations
 EXIT_USAGE = 2
@@ -128,7 +129,7 @@ def _demo(args: argparse.Namespace, spec: Any) -> int:
     # Sanity check before anything runs: the host tools answer --help for every command we need.
     for sub in ("record", "track", "plot", "jitter"):
         _run([*ctl, sub, "--help"], f"ieha-ctl {sub}", 60)
-    from firmware_model.device_params import FirmwareParams
+    from firmware_model.firmware_params import FirmwareParams
     from firmware_model.warmup import warmup
 
     warmup(lambda: print("ieha-emu demo: compiling the model kernels (once, about a minute)…", flush=True))

@@ -3,7 +3,7 @@
 Every runner (realtime, lockstep, fast) and the in-process API call :meth:`Engine.tick` (or
 :meth:`Engine.tick_scheduled`) once per device tick with the frames received since the previous tick, in
 arrival order. Nothing here reads a clock or touches a bus, so a recorded frame sequence replays into a new
-Engine bit-exactly (``emulator.sim.replay_commands``).
+Engine bit-exactly (``emulator.replay.replay_commands``).
 
 Receive side (never raises on any input): each frame is decoded by the DBC codec with the E2E receiver
 state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its own N). The tick's
@@ -50,9 +50,9 @@ from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
 from dbc.codec import Codec, Decoded, EncodeError
 from dbc.routes import rx_route, tx_route
 from firmware_model.device import DeviceBatch, NodeOutput
-from firmware_model.device_params import ParamRequest
 from firmware_model.firmware import REJECTION_REASONS
-from firmware_model.params import IEHAParams
+from firmware_model.firmware_params import ParamRequest
+from firmware_model.plant_params import IEHAParams
 
 from . import bustiming, engine_faults, engine_io
 from .faults import Fault

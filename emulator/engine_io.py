@@ -14,7 +14,7 @@ from numba import njit
 
 from dbc.batch_kernels import compiled
 from firmware_model.device import NodeOutput
-from firmware_model.device_params import TICK_S
+from firmware_model.firmware_params import TICK_S
 from firmware_model.sensors import CHANNELS
 from firmware_model.types import DeviceState, FaultCode
 

@@ -5,7 +5,7 @@ and ``study`` build the plant and firmware parameter sets they hand to an in-pro
 types from here rather than from ``firmware_model`` directly.
 """
 
-from firmware_model.device_params import FirmwareParams
-from firmware_model.params import IEHAParams, ParamError
+from firmware_model.firmware_params import FirmwareParams
+from firmware_model.plant_params import IEHAParams, ParamError
 
 __all__ = ["FirmwareParams", "IEHAParams", "ParamError"]

@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from dbc import bus as _shared
+from dbc import transport as _shared
 from dbc.errors import BusError, UsageError
 
 from .buses import BusSpec, parse_bus_spec, resolve
@@ -92,7 +92,7 @@ def bus_layout(
 def _one_bus(entry: Any, *, fd: bool, allow_network: bool) -> BusSpec:
     if isinstance(entry, BusSpec):
         return replace(entry, nodes=sorted(entry.nodes) if entry.nodes is not None else None)
-    if isinstance(entry, _shared.BusSpec):  # dbc.bus's, without nodes: nodes_per_bus gives them
+    if isinstance(entry, _shared.BusSpec):  # dbc.transport's, without nodes: nodes_per_bus gives them
         return BusSpec(**vars(entry))
     if isinstance(entry, str):
         d = parse_bus_spec(entry)
@@ -136,7 +136,7 @@ def command_line(
 ) -> list[str]:
     """``python -m emulator run …`` for ``specs`` (the first bus by ``-i -c -b``, the rest by ``--bus``).
 
-    ``cfg`` is the :class:`emulator.app.RunConfig` already validated; ``files``: ``--params``,
+    ``cfg`` is the :class:`emulator.run.RunConfig` already validated; ``files``: ``--params``,
     ``--firmware-params`` and ``--faults`` as paths (None: not given)."""
     first = specs[0]
     args = [sys.executable, "-m", "emulator", "run", *first.cli_args()]

@@ -32,12 +32,12 @@ from typing import Any, TextIO
 
 import can
 
-from dbc.bus import enlarge_receive_buffer
 from dbc.ids import SYNC_ID, device_rx_ids, device_tx_ids
 from dbc.rxfilter import RxPath
+from dbc.transport import BusError, enlarge_receive_buffer, open_bus
 
 from . import clock as clk
-from .buses import BusError, BusSpec, open_bus
+from .buses import BusSpec
 from .metrics import Counters, TickMetrics
 from .scheduler import Schedule, wait_until
 

@@ -3,7 +3,7 @@
 Why: one Python thread cannot serve the buses of a whole robot at 1 kHz (the GIL serialises every
 device tick); a real robot's buses are independent controllers that share only time. So each group of
 buses gets its own process (``multiprocessing`` spawn: no inherited locks or numba state) with its own
-:class:`emulator.app.Run`, and all of them tick on the same ``CLOCK_MONOTONIC`` deadlines: the parent
+:class:`emulator.run.Run`, and all of them tick on the same ``CLOCK_MONOTONIC`` deadlines: the parent
 waits until every worker has built its devices and opened its buses, then sends one start time (slot 0),
 so the buses stay in phase as on a real robot. Lock-step and fast mode run per bus as in one process.
 
@@ -29,7 +29,7 @@ from typing import Any
 
 from dbc.errors import IEHAError, UsageError
 
-from .app import Run, RunConfig
+from .run import Run, RunConfig
 
 START_MARGIN_NS = 200_000_000  # from "all ready" to slot 0: every worker is waiting on its pipe by then
 READY_TIMEOUT_S = 120.0  # building engines (numba caches cold) and opening buses
@@ -108,7 +108,8 @@ def _worker_main(index: int, cfg: RunConfig, conn: Connection, quiet: bool, csv:
 
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _on_signal)
-    from .buses import BusError
+    from dbc.transport import BusError
+
     from .runner import BusLost
 
     try:

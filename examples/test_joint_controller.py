@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_model.device_params import FirmwareParams
+from firmware_model.firmware_params import FirmwareParams
 from firmware_model.types import DeviceState, FaultCode
 from host_tools.traces import load
 from host_tools.verify import verify

@@ -26,7 +26,7 @@ import math
 
 from numba import njit
 
-from firmware_model.device_params import TICK_S
+from firmware_model.firmware_params import TICK_S
 
 # Float rows: state, then configuration (derived from params and limits by ``firmware._config``).
 (F_PREV_POS, F_PREV2_POS, F_VEL, F_I, F_P_SUP, F_STUCK_VALUE, F_P_PEAK, F_I2T, F_SETPOINT, F_DRIVE_SP,

@@ -18,7 +18,7 @@ from numba import njit
 from scipy.linalg import expm
 
 from firmware_model import _layout as L_
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 
 # state order of the LTI sub-system
 LTI_STATES = ("i", "zi", "zx", "X", "Xd")

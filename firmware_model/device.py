@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_model import _firmware_kernel as K
-from firmware_model.device_params import TICK_S, ActuatorLimits, FirmwareParams, ParamRequest
 from firmware_model.firmware import Firmware, FirmwareBatch
-from firmware_model.params import IEHAParams
+from firmware_model.firmware_params import TICK_S, ActuatorLimits, FirmwareParams, ParamRequest
 from firmware_model.plant import Plant
+from firmware_model.plant_params import IEHAParams
 from firmware_model.sensors import Sensors
 from firmware_model.types import DeviceState, FaultCode
 

@@ -30,7 +30,7 @@ from enum import IntEnum
 import numpy as np
 
 from firmware_model import _firmware_kernel as K
-from firmware_model.device_params import (
+from firmware_model.firmware_params import (
     PARAM_TABLE,
     TICK_S,
     ActuatorLimits,

@@ -16,7 +16,7 @@ import numpy as np
 
 from firmware_model import _kernel as K
 from firmware_model.coil import lti_matrices
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 __all__ = ["Plant", "PlantState", "kernel_params", "simulate"]

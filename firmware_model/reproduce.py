@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from firmware_model.friction import friction
-from firmware_model.params import IEHAParams
 from firmware_model.plant import simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 T_END = 0.5  # s, the paper's time axis

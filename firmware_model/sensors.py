@@ -33,8 +33,8 @@ import numpy as np
 from numba import njit
 
 from firmware_model import _kernel as K
-from firmware_model.params import IEHAParams
 from firmware_model.plant import PlantState
+from firmware_model.plant_params import IEHAParams
 
 __all__ = ["BLOCK_TICKS", "CHANNELS", "Measurements", "Sensors"]
 

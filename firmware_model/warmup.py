@@ -92,7 +92,7 @@ def _exercise() -> None:
     import numpy as np
 
     from firmware_model.device import DeviceBatch, NodeInput
-    from firmware_model.params import IEHAParams
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.sensors import Sensors
 
     p = IEHAParams()

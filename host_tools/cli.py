@@ -16,10 +16,10 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from dbc import cli_types
+from dbc import cli_types, transport
 from dbc.errors import BusError, IEHAError, UsageError
 
-from . import buses, cli_checks
+from . import cli_checks
 from .identify import command as identify_command
 from .replay import FILTER_EXAMPLE
 from .study import cli as study_cli  # ieha-ctl study: its parser and command are in host_tools/study/cli.py
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     t = sub.add_parser("track", help="closed-loop position control of one or more nodes")
-    buses.add_bus_arguments(t)
+    transport.add_bus_arguments(t)
     t.add_argument(
         "--node",
         "--nodes",
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(t)
 
     r = sub.add_parser("record", help="record every frame on the bus to a trace file")
-    buses.add_bus_arguments(r)
+    transport.add_bus_arguments(r)
     r.add_argument(
         "-o",
         "--output",
@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="send a trace's frames again on an absolute schedule")
     rp.add_argument("file", metavar="FILE")
-    buses.add_bus_arguments(rp)
+    transport.add_bus_arguments(rp)
     rp.add_argument("--speed", type=_pos_float, default=1.0, help="time scale (2 = twice as fast)")
     rp.add_argument("--loop", type=_pos_int, default=1, metavar="N", help="play the trace N times")
     rp.add_argument("--filter", metavar="IDS", help=f"only these IDs: {FILTER_EXAMPLE},Feedback_N01,...")
@@ -182,12 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
         "-b",
         "--bitrate",
         type=cli_types.bit_rate,
-        help=f"nominal bitrate for bus load (default: header, else {buses.DEFAULT_BITRATE})",
+        help=f"nominal bitrate for bus load (default: header, else {transport.DEFAULT_BITRATE})",
     )
     j.add_argument(
         "--data-bitrate",
         type=cli_types.data_bit_rate,
-        help=f"CAN FD data bitrate (default: header, else {buses.DEFAULT_DATA_BITRATE})",
+        help=f"CAN FD data bitrate (default: header, else {transport.DEFAULT_DATA_BITRATE})",
     )
     j.add_argument(
         "--deadline",
@@ -276,10 +276,10 @@ def info(args: argparse.Namespace, line: str) -> None:
 
 def _open_bus(args: argparse.Namespace, rcvbuf: int | None = None):
     """The bus of the options, opened (a BusError: one line, exit 2 from main)."""
-    spec = buses.resolve(args)
+    spec = transport.resolve_args(args)
     if spec.network_warning:  # the first line of output, even with -q
         print(f"ieha-ctl {args.command}: {spec.network_warning}", file=sys.stderr, flush=True)
-    bus = buses.open_bus(spec, rcvbuf=rcvbuf)
+    bus = transport.open_bus(spec, rcvbuf=rcvbuf)
     info(args, f"bus: {spec.describe()} ({spec.reason})")
     return spec, bus
 
@@ -468,8 +468,8 @@ def cmd_jitter(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     bus = (trace.header.bus if trace.header else None) or {}
-    bitrate = args.bitrate or bus.get("bitrate") or buses.DEFAULT_BITRATE
-    data_bitrate = args.data_bitrate or bus.get("data_bitrate") or buses.DEFAULT_DATA_BITRATE
+    bitrate = args.bitrate or bus.get("bitrate") or transport.DEFAULT_BITRATE
+    data_bitrate = args.data_bitrate or bus.get("data_bitrate") or transport.DEFAULT_DATA_BITRATE
     result = jitter.analyse(
         trace.frames,
         bitrate=float(bitrate),

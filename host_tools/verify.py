@@ -1,7 +1,7 @@
 """``ieha-ctl verify``: closed-loop regression of a lockstep trace against the model.
 
 The robot-side frames of the trace (SYNC, Command, ParamRequest) are replayed into a fresh in-process
-emulator Engine, one tick per SYNC (``emulator.sim.replay_commands``: the lock-step semantics of
+emulator Engine, one tick per SYNC (``emulator.replay.replay_commands``: the lock-step semantics of
 docs/architecture.md), and every device frame the model produces is compared with the recorded one of the
 same ID and position in that ID's sequence (the i-th Feedback_N01 of the trace against the model's i-th);
 the divergence report names the model's tick.

@@ -12,7 +12,7 @@ Why it is built this way:
 - The model itself runs noise-free and unquantised (smooth in θ, so forward differences give J); with the
   trace's noise seed known (a lock-step emulator trace), that seed's sensor-noise realisation is added, so
   only the quantisation of the recording remains in the residual.
-- One batched run (``emulator.sim.simulate_batch``, p + 1 parameter sets) gives the residual and its
+- One batched run (``emulator.replay.simulate_batch``, p + 1 parameter sets) gives the residual and its
   forward-difference Jacobian together.
 """
 

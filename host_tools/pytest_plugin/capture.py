@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # imported lazily at run time: the plugin loads in every pyte
 __all__ = ["MAX_KEPT_FRAMES", "RECEIVE_BUFFER", "TraceCapture"]
 
 MAX_KEPT_FRAMES = 500_000  # in memory for the plot (~2 min of one joint at 1 kHz); the file has them all
-#: receive buffer of the listener's socket (udp_multicast, socketcan; best effort, dbc.bus), so that a
+#: receive buffer of the listener's socket (udp_multicast, socketcan; best effort, dbc.transport), so that a
 #: listener starved of CPU for a while (a loaded CI machine, a fast-mode loop holding the GIL) loses nothing
 RECEIVE_BUFFER = 8 << 20
 
@@ -51,7 +51,7 @@ class TraceCapture:
     def start(self) -> TraceCapture:
         import can
 
-        from dbc.bus import enlarge_receive_buffer, open_bus
+        from dbc.transport import enlarge_receive_buffer, open_bus
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._bus = open_bus(self.spec)

@@ -169,7 +169,7 @@ def ieha_robot(_ieha_run: IEHARun):
 @pytest.fixture
 def ieha_bus(ieha_emulator: Emulator, _ieha_spec: BusSpec):
     """A python-can bus on the emulator's channel, for the test's own controller; shut down at teardown."""
-    from dbc.bus import open_bus
+    from dbc.transport import open_bus
 
     bus = open_bus(_ieha_spec)
     try:

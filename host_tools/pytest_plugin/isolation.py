@@ -72,7 +72,8 @@ def isolated_channel(interface: str) -> tuple[str, dict[str, Any]]:
 
 def bus_spec(options: IEHAOptions) -> BusSpec:
     """The :class:`emulator.buses.BusSpec` of a test: the isolated channel unless one is given."""
-    from emulator.buses import BusError, resolve
+    from dbc.transport import BusError
+    from emulator.buses import resolve
 
     kwargs = dict(options.bus_kwargs)
     channel = options.channel

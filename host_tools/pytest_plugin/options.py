@@ -82,7 +82,7 @@ OPTION_NAMES = tuple(f.name for f in fields(IEHAOptions))
 
 
 def _parse_nodes(value: Any, where: str) -> tuple[int, ...]:
-    from dbc.bus import parse_nodes
+    from dbc.transport import parse_nodes
 
     try:
         if isinstance(value, int) and not isinstance(value, bool):

@@ -1,4 +1,4 @@
-"""dbc.bus, the bus options both sides use: precedence, the interface-local default, DBC bit rates, errors."""
+"""dbc.transport, the bus options of both sides: precedence, interface-local default, bit rates, errors."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import cantools
 import pytest
 
 from dbc import DBC_CLASSIC, DBC_FD
-from dbc import bus as B
+from dbc import transport as B
 
 
 @pytest.fixture
@@ -204,7 +204,7 @@ def test_parse_nodes():
     ],
 )
 def test_udp_multicast_groups_that_leave_the_host_need_allow_network(group, local):
-    from dbc.bus import BusError, leaves_host, resolve
+    from dbc.transport import BusError, leaves_host, resolve
 
     assert (leaves_host("udp_multicast", group) is None) == local
     if local:
@@ -218,7 +218,7 @@ def test_udp_multicast_groups_that_leave_the_host_need_allow_network(group, loca
 
 
 def test_unknown_bus_kwargs_are_refused():
-    from dbc.bus import BusError, resolve
+    from dbc.transport import BusError, resolve
 
     with pytest.raises(BusError, match="prot"):
         resolve("udp_multicast", "ff11::1e4a:1", kwargs={"prot": 43114})

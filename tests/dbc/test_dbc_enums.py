@@ -45,10 +45,10 @@ def test_dbc_package_does_not_import_other_layers():
 
 
 def test_parameter_table_agrees_with_firmware():
-    """Index, name, wire unit, SI factor and access of each parameter: DBC == firmware_model.device_params."""
+    """Index, name, wire unit, SI factor and access of each parameter: same in the DBC and firmware_params."""
     from dbc import UNIT_TO_SI
 
-    dp = pytest.importorskip("firmware_model.device_params")
+    dp = pytest.importorskip("firmware_model.firmware_params")
     PARAM_TABLE, ParamAccess, ParamIndex, ParamStatus = (
         dp.PARAM_TABLE,
         dp.ParamAccess,

@@ -13,7 +13,7 @@ from dbc.errors import BusError, IEHAError, UsageError, one_line
 
 PACKAGES = ("dbc", "emulator", "host_tools", "firmware_model")
 #: outside the family on purpose: firmware_model imports nothing of the project (pure)
-OUTSIDE = {"firmware_model.params.ParamError"}
+OUTSIDE = {"firmware_model.plant_params.ParamError"}
 #: defined in modules other work is changing at the same time; re-parented when those land
 PENDING = {
     "dbc.fastcodec.EncodeError",  # -> EncodeError(UsageError)
@@ -52,13 +52,13 @@ def test_every_project_exception_is_in_the_family():
         ("host_tools.trajectories.TrajectoryError", ValueError),
         ("host_tools.identify.model.IdentifyInputError", ValueError),
         ("host_tools.study.spec.StudyError", ValueError),
-        ("dbc.bus.BusError", RuntimeError),
+        ("dbc.transport.BusError", RuntimeError),
         ("emulator.runner.BusLost", RuntimeError),
         ("emulator.workers.WorkerError", RuntimeError),
         ("emulator.demo.DemoError", RuntimeError),
         ("host_tools.study.execute.ClusterError", RuntimeError),
         ("host_tools.study.sim.RunError", RuntimeError),
-        ("firmware_model.params.ParamError", ValueError),
+        ("firmware_model.plant_params.ParamError", ValueError),
     ],
 )
 def test_each_class_keeps_its_builtin_base(path, builtin):
@@ -76,12 +76,12 @@ def test_input_errors_are_usage_errors_and_bus_errors_are_bus_errors():
 
 
 def test_one_usage_error_and_one_bus_error_wherever_they_are_imported_from():
-    import emulator.buses
+    import dbc.transport
     import emulator.cli
     import host_tools.cli
 
     assert emulator.cli.UsageError is host_tools.cli.UsageError is UsageError
-    assert emulator.buses.BusError is BusError
+    assert dbc.transport.BusError is BusError
 
 
 def test_one_line():

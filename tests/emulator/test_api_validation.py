@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import pytest
 
-from dbc.bus import BusError
+from dbc.transport import BusError
 from emulator.api import Emulator
 from emulator.faults import FaultError
-from firmware_model.device_params import FirmwareParams
-from firmware_model.params import IEHAParams, ParamError
+from firmware_model.firmware_params import FirmwareParams
+from firmware_model.plant_params import IEHAParams, ParamError
 
 
 @pytest.mark.parametrize(

@@ -10,9 +10,9 @@ import time
 import can
 import pytest
 
-from dbc.bus import BusError
 from dbc.errors import IEHAError, UsageError
 from dbc.ids import SYNC_ID, frame_id
+from dbc.transport import BusError
 from emulator.api import Emulator
 from emulator.buses import parse_bus_spec
 from emulator.workers import WorkerError
@@ -113,8 +113,8 @@ def test_layout_from_dicts_specs_and_nodes_per_bus_is_the_clis_bus_syntax():
     extra = parse_bus_spec(args[args.index("--bus") + 1])  # what ieha-emu run will read back
     assert extra["channel"] == g1 and extra["nodes"] == [3, 4] and extra["kwargs"] == {"port": p1}
 
-    # dbc.bus's BusSpec (no nodes of its own) and emulator.buses' with nodes
-    from dbc.bus import resolve as resolve_shared
+    # dbc.transport's BusSpec (no nodes of its own) and emulator.buses' with nodes
+    from dbc.transport import resolve as resolve_shared
     from emulator.buses import resolve
 
     shared = resolve_shared("udp_multicast", g0, kwargs={"port": p0})

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from dbc import bus as shared
+from dbc import transport as shared
+from dbc.transport import BusError, parse_nodes
 from emulator import buses
-from emulator.buses import BusError, parse_bus_spec, parse_nodes, resolve
+from emulator.buses import parse_bus_spec, resolve
 
 
 def test_default_is_udp_multicast_without_vcan0(monkeypatch):
@@ -59,8 +60,8 @@ def test_bad_interface_and_specs():
 
 def test_run_options_resolve_to_per_bus_nodes(monkeypatch):
     """``ieha-emu run``: the shared bus options, ``--bus`` for more buses, each BusSpec with its nodes."""
-    from emulator.app import config_from_args
     from emulator.cli import build_parser
+    from emulator.run import config_from_args
 
     monkeypatch.setattr(shared, "python_can_config", lambda: None)
     monkeypatch.setattr(shared, "VCAN_SYSFS", "/nonexistent/vcan0")

@@ -18,7 +18,7 @@ from dbc.generate import HERE, load_template
 from emulator.canopen import CANopenEngine
 from emulator.canopen.sdo import ParamJob, SdoServer
 from emulator.engine import Engine
-from firmware_model.device_params import ParamStatus
+from firmware_model.firmware_params import ParamStatus
 
 TPL = load_template()
 DB = cantools.database.load_file(str(HERE / TPL["canopen"]["dbc_file"]))

@@ -23,9 +23,9 @@ canopen = pytest.importorskip("canopen")
 from dbc import Codec, E2ESender  # noqa: E402
 from dbc import canopen as co  # noqa: E402
 from dbc.generate import HERE, load_template  # noqa: E402
-from emulator.app import Run, RunConfig  # noqa: E402
 from emulator.buses import BusSpec  # noqa: E402
 from emulator.faults import Fault  # noqa: E402
+from emulator.run import Run, RunConfig  # noqa: E402
 
 EDS = HERE / load_template()["canopen"]["eds_file"]
 LIVE = 60.0  # liveness bound [s] of a wait (a loaded machine), never a timing check

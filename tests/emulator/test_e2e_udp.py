@@ -10,7 +10,7 @@ import time
 import can
 import pytest
 
-from emulator.sim import replay_commands
+from emulator.replay import replay_commands
 
 from .conftest import ROOT, emu_run
 from .helpers import PositionLaw

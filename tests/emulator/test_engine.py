@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dbc.codec import Codec, Decoded
 from emulator.engine import Engine
-from emulator.sim import replay_commands
+from emulator.replay import replay_commands
 
 from .helpers import PositionLaw
 
@@ -166,8 +166,8 @@ def test_garbage_does_not_disturb_a_closed_loop():
 
 
 def test_simulate_batch_matches_single_runs_and_spans_more_than_16_sets():
-    from emulator.sim import commands_from_frames, simulate_batch
-    from firmware_model.params import IEHAParams
+    from emulator.replay import commands_from_frames, simulate_batch
+    from firmware_model.plant_params import IEHAParams
 
     eng = Engine([1], seed=7)
     sent, _ = closed_loop(eng, PositionLaw(), 200)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dbc.codec import Codec, E2ESender
 from emulator.engine import Engine
-from firmware_model.device_params import PARAM_TABLE, ParamStatus
+from firmware_model.firmware_params import PARAM_TABLE, ParamStatus
 from firmware_model.types import DeviceState, Mode
 
 GUARDED = [s for s in PARAM_TABLE.values() if s.guarded]

@@ -9,7 +9,8 @@ import threading
 import can
 import pytest
 
-from emulator.buses import BusError, resolve
+from dbc.transport import BusError
+from emulator.buses import resolve
 from emulator.engine import Engine
 from emulator.runner import BusLost, Link, Runner
 

@@ -8,7 +8,7 @@ import uuid
 import can
 
 from emulator.api import Emulator
-from emulator.app import Run
+from emulator.run import Run
 
 from .conftest import unique_udp
 from .helpers import PositionLaw

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_model.params import IEHAParams
 from firmware_model.plant import simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 sys.path.insert(0, str(Path(__file__).parent))  # reference_model is a test helper, not a package module

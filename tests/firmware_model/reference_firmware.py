@@ -29,7 +29,7 @@ import math
 from collections.abc import Mapping, Sequence
 from enum import IntEnum
 
-from firmware_model.device_params import (
+from firmware_model.firmware_params import (
     PARAM_TABLE,
     TICK_S,
     ActuatorLimits,

@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 
 NAMES = ("i", "zi", "X", "Xd", "Pe1", "Pe2", "E", "Ed", "Y", "Yd", "WA", "WB")
 IDX = {k: j for j, k in enumerate(NAMES)}

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from firmware_model.device import DeviceBatch, NodeInput
-from firmware_model.device_params import FirmwareParams, ParamAccess, ParamIndex, ParamRequest, ParamStatus
 from firmware_model.firmware import SensorCheck
-from firmware_model.params import IEHAParams
+from firmware_model.firmware_params import FirmwareParams, ParamAccess, ParamIndex, ParamRequest, ParamStatus
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DeviceState, DriveMode, FaultCode
 
 

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_model.device_params import (
+from firmware_model.firmware import Firmware, InvalidCommand, SensorCheck
+from firmware_model.firmware_params import (
     PARAM_TABLE,
     TICK_S,
     ActuatorLimits,
@@ -20,7 +21,6 @@ from firmware_model.device_params import (
     ParamStatus,
     firmware_version_number,
 )
-from firmware_model.firmware import Firmware, InvalidCommand, SensorCheck
 from firmware_model.types import DeviceState, DriveMode, FaultCode, Mode
 
 LIM = ActuatorLimits()

@@ -19,10 +19,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_model.device import DeviceBatch, NodeInput
-from firmware_model.device_params import TICK_S, ActuatorLimits, FirmwareParams, ParamRequest
 from firmware_model.firmware import INVALID_COMMAND_REASONS, REJECTION_REASONS, Firmware
-from firmware_model.params import IEHAParams
+from firmware_model.firmware_params import TICK_S, ActuatorLimits, FirmwareParams, ParamRequest
 from firmware_model.plant import Plant
+from firmware_model.plant_params import IEHAParams
 from firmware_model.sensors import Sensors
 
 LIM = ActuatorLimits()

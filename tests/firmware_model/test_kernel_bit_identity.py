@@ -17,8 +17,8 @@ import pytest
 import reference_kernel as R
 
 from firmware_model import _kernel as K
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant
+from firmware_model.plant_params import IEHAParams
 
 TICKS = 400
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import firmware_model
-from firmware_model.params import IEHAParams, ParamError
+from firmware_model.plant_params import IEHAParams, ParamError
 
 
 def test_appendix_values_in_si():

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant, PlantState, simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 P = IEHAParams()

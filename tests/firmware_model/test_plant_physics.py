@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from firmware_model.friction import friction
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant, simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 
@@ -142,7 +142,7 @@ def test_distributor_lag_delays_the_reversal(params):
 
 _NOJIT_SCRIPT = """
 import json
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 from firmware_model.plant import Plant
 from firmware_model.types import DriveMode
 p = IEHAParams()

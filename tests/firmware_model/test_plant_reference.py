@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import reference_model as ref_model
 
-from firmware_model.params import IEHAParams
 from firmware_model.plant import simulate
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 pytestmark = pytest.mark.slow

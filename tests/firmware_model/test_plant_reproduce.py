@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_model import reproduce
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 
 
 def test_reproduction_cli(tmp_path):

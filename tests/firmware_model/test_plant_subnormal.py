@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from firmware_model import _kernel as K
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant
+from firmware_model.plant_params import IEHAParams
 from firmware_model.types import DriveMode
 
 TINY = np.finfo(np.float64).tiny
@@ -86,7 +86,7 @@ def test_flush_keeps_sign_nan_and_everything_at_or_above_the_threshold():
 
 _NOJIT_SCRIPT = """
 import json, numpy as np
-from firmware_model.params import IEHAParams
+from firmware_model.plant_params import IEHAParams
 from firmware_model.plant import Plant
 p = IEHAParams()
 pl = Plant(p, 2)

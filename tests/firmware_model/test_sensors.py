@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_model.params import IEHAParams
 from firmware_model.plant import Plant
+from firmware_model.plant_params import IEHAParams
 from firmware_model.sensors import CHANNELS, Sensors
 from firmware_model.types import DriveMode
 

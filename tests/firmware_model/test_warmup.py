@@ -22,8 +22,8 @@ def test_warmup_covers_every_kernel_signature_the_runtime_uses():
     assert all(before[k] >= 1 for k in entry) and before["sensors._measure_kernel"] == 3
 
     from emulator.api import Emulator
-    from firmware_model.params import IEHAParams
     from firmware_model.plant import Plant, simulate
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.sensors import Sensors
 
     with Emulator(bus=None, mode="fast", nodes=[1, 2], seed=3) as emu:

@@ -280,7 +280,7 @@ def test_allow_network_is_said_in_the_first_line(capsys, monkeypatch, tmp_path):
     """With --allow-network a wide group is accepted and the first line of output says so, also with -q.
     The bus is never opened here (opening is stopped before a socket exists): tests put no traffic on a
     network."""
-    from dbc.bus import BusError
+    from dbc.transport import BusError
     from emulator import app
     from host_tools import buses
 

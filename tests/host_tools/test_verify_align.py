@@ -90,7 +90,7 @@ def test_a_real_difference_is_still_a_mismatch_after_alignment(base, tmp_path):
 
 
 def test_seed_and_params_come_from_the_trace_header_and_options_override(base, tmp_path):
-    from firmware_model.params import IEHAParams
+    from firmware_model.plant_params import IEHAParams
 
     ident = {
         "tool": "ieha-emu",

@@ -10,7 +10,7 @@ pytest_plugins = ["pytester"]
 
 ROBOT_TEST = '''
 import pytest
-from dbc.bus import open_bus
+from dbc.transport import open_bus
 from host_tools.client import IEHAClient
 
 

@@ -282,7 +282,7 @@ def test_isolated_channels_are_unique_and_silent_to_each_other() -> None:
     assert a[0] != b[0] and a[1]["port"] != b[1]["port"]
     specs = [bus_spec(IEHAOptions(bus="udp_multicast")) for _ in range(2)]
     with Emulator(bus=specs[0], mode="lockstep") as e1, Emulator(bus=specs[1], mode="lockstep") as e2:
-        from emulator.buses import open_bus
+        from dbc.transport import open_bus
 
         b1, b2 = open_bus(specs[0]), open_bus(specs[1])
         try:

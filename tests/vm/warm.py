@@ -48,7 +48,7 @@ def warm_kernels() -> None:
     """Tick one device through boot, spool-position and coil-current control and idle ticks: the calls
     (with the argument types) the emulator and ``ieha-ctl verify`` make, so every kernel is compiled."""
     from firmware_model.device import DeviceBatch, NodeInput
-    from firmware_model.params import IEHAParams
+    from firmware_model.plant_params import IEHAParams
     from firmware_model.types import Mode
 
     dev = DeviceBatch([1], IEHAParams(), seed=0)

@@ -1,0 +1,40 @@
+"""The modules renamed for what they hold keep their old names for one release: importing an old name warns
+(DeprecationWarning naming the new module) and every name is the new module's object."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import warnings
+
+import pytest
+
+RENAMED = [
+    ("dbc.bus", "dbc.transport", "open_bus"),
+    ("firmware_model.params", "firmware_model.plant_params", "IEHAParams"),
+    ("firmware_model.device_params", "firmware_model.firmware_params", "FirmwareParams"),
+    ("emulator.sim", "emulator.replay", "replay_commands"),
+    ("emulator.app", "emulator.run", "RunConfig"),
+]
+
+
+@pytest.mark.parametrize("old, new, name", RENAMED)
+def test_old_module_name_warns_and_resolves_to_the_new_objects(old: str, new: str, name: str) -> None:
+    sys.modules.pop(old, None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mod = importlib.import_module(old)
+    assert any(issubclass(w.category, DeprecationWarning) and new in str(w.message) for w in caught), caught
+    assert getattr(mod, name) is getattr(importlib.import_module(new), name)
+    with pytest.raises(AttributeError):
+        mod.no_such_name  # noqa: B018
+
+
+def test_the_project_itself_imports_no_old_name() -> None:
+    """The CLIs, the API and the plugin load without touching a deprecated alias."""
+    import subprocess
+
+    code = ("import warnings; warnings.simplefilter('error', DeprecationWarning)\n"
+            "import emulator.cli, host_tools.cli, emulator.api, host_tools.pytest_plugin, host_tools.verify, "
+            "host_tools.identify, host_tools.study, emulator.demo, emulator.workers, emulator.canopen")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True)
