@@ -34,7 +34,8 @@ def test_the_project_itself_imports_no_old_name() -> None:
     """The CLIs, the API and the plugin load without touching a deprecated alias."""
     import subprocess
 
-    modules = ("emulator.cli", "host_tools.cli", "emulator.api", "host_tools.pytest_plugin", "host_tools.verify",
-               "host_tools.identify", "host_tools.study", "emulator.demo", "emulator.workers", "emulator.canopen")
+    modules = ("emulator.cli", "host_tools.cli", "emulator.api", "host_tools.pytest_plugin",
+               "host_tools.verify", "host_tools.identify", "host_tools.study", "emulator.demo",
+               "emulator.workers", "emulator.canopen")
     code = "import warnings; warnings.simplefilter('error', DeprecationWarning)\nimport " + ", ".join(modules)
     subprocess.run([sys.executable, "-c", code], check=True)
