@@ -56,12 +56,12 @@ def _replay(a: argparse.Namespace) -> None:
 
 
 def _verify(a: argparse.Namespace) -> None:
-    from emulator import app
+    from emulator import run
 
-    params = app.load_params(a.params)  # ValueError names the file and the parameter
-    fw = app.load_firmware_params(a.firmware_params)
+    params = run.load_params(a.params)  # ValueError names the file and the parameter
+    fw = run.load_firmware_params(a.firmware_params)
     if fw is not None:
-        app.check_firmware_params(fw, params, [1])
+        run.check_firmware_params(fw, params, [1])
     tolerances(a.tol)
     if a.out:
         cli_types.check_output(a.out, cli_types.TRACE_SUFFIXES, "--out")
@@ -111,7 +111,7 @@ def plot_window(start: float | None, frames: list[Any]) -> None:
 
 
 def _identify(a: argparse.Namespace) -> None:
-    from emulator import app
+    from emulator import run
 
     _node(a.node)
     names = [n.strip() for n in a.params.split(",")]
@@ -121,7 +121,7 @@ def _identify(a: argparse.Namespace) -> None:
     if dup:
         raise ValueError(f"--params {a.params!r}: {dup[0]} is named twice")
     if a.start:
-        app.load_params(a.start)
+        run.load_params(a.start)
     if a.max_nfev > 10_000:
         raise ValueError(f"--max-nfev {a.max_nfev}: at most 10000 iterations")
     if a.out:

@@ -68,7 +68,7 @@ def run_identity(trace: Trace, nodes: list[int]) -> tuple[dict[str, Any] | None,
 
 def _settings(trace, nodes, params, firmware_params, seed):
     """Seed, plant and firmware parameters, rate: explicit option > trace header > default; and from where."""
-    from emulator import app
+    from emulator import run
     from emulator.model import FirmwareParams, IEHAParams, ParamError
 
     ident, note = run_identity(trace, nodes)
@@ -85,7 +85,7 @@ def _settings(trace, nodes, params, firmware_params, seed):
         seed, used["seed"] = 0, "default (the trace records no emulator run)"
     try:
         if params is not None:
-            p, used["params"] = app.load_params(params), f"--params {params}"
+            p, used["params"] = run.load_params(params), f"--params {params}"
         elif ident is not None and ident.get("params") is not None:
             raw = ident["params"]
             p = (
@@ -97,7 +97,7 @@ def _settings(trace, nodes, params, firmware_params, seed):
         else:
             p, used["params"] = None, "defaults (Appendix I)"
         if firmware_params is not None:
-            fp = app.load_firmware_params(firmware_params)
+            fp = run.load_firmware_params(firmware_params)
             used["firmware_params"] = f"--firmware-params {firmware_params}"
         elif ident is not None and ident.get("firmware_params") is not None:
             raw = ident["firmware_params"]
@@ -149,7 +149,7 @@ def verify(
 ) -> dict[str, Any]:
     """Replay and compare; the result dict's ``match`` is the verdict (see the module docstring)."""
     from dbc.codec import Codec, Decoded
-    from emulator import sim
+    from emulator import replay
 
     from .align import align
 
@@ -195,7 +195,7 @@ def verify(
                 bar.update(1)
 
         try:
-            res = sim.replay_commands(
+            res = replay.replay_commands(
                 al.robot, nodes, params=p, seed=seed, fd=fd, firmware_params=fp, rate=rate, on_tick=on_tick
             )
         finally:

@@ -39,3 +39,24 @@ def test_the_project_itself_imports_no_old_name() -> None:
                "emulator.workers", "emulator.canopen")
     code = "import warnings; warnings.simplefilter('error', DeprecationWarning)\nimport " + ", ".join(modules)
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_no_source_file_names_an_old_module() -> None:
+    """Also the imports inside functions, which importing the modules does not reach."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    aliases = {old for old, _, _ in RENAMED}
+    pat = re.compile(r"^\s*(?:from\s+(\S+)\s+import\s+(\w+)|import\s+(\S+))", re.M)
+    hits = []
+    for py in root.glob("[a-z]*/**/*.py"):
+        if ".venv" in py.parts or py.name == "test_renamed_modules.py":
+            continue
+        if ".".join(py.relative_to(root).with_suffix("").parts) in aliases:
+            continue
+        for m in pat.finditer(py.read_text()):
+            names = {m.group(1), f"{m.group(1)}.{m.group(2)}", m.group(3)}
+            if names & aliases:
+                hits.append(f"{py.relative_to(root)}: {m.group(0).strip()}")
+    assert not hits, hits

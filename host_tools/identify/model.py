@@ -81,7 +81,7 @@ def measured_feedback(trace: Trace, node: int, fd: bool) -> dict[str, np.ndarray
 
 def load(trace: Trace, node: int | None, max_ticks: int | None):
     """(commands, measured, node, fd, lockstep, n_nodes) of one node of a trace, checked for use in a fit."""
-    from emulator import sim
+    from emulator import replay
 
     frames = trace.frames
     fd = any(m.is_fd or len(m.data) > 8 for m in frames)
@@ -100,7 +100,7 @@ def load(trace: Trace, node: int | None, max_ticks: int | None):
         from ..align import align
 
         ordered = align(ordered, [node], fd).robot
-    commands = sim.commands_from_frames(ordered, node, fd=fd, split="sync" if lockstep else "feedback")
+    commands = replay.commands_from_frames(ordered, node, fd=fd, split="sync" if lockstep else "feedback")
     meas = measured_feedback(trace, node, fd)
     if not meas:
         raise IdentifyInputError(f"{trace.path}: no Feedback frames of node {node}")
@@ -109,7 +109,7 @@ def load(trace: Trace, node: int | None, max_ticks: int | None):
         n = min(n, max_ticks)
     if n < 50:
         raise IdentifyInputError(f"{trace.path}: only {n} ticks with command and feedback; need at least 50")
-    cmds = sim.CommandSequence(commands.commands[:n], commands.rejections[:n])
+    cmds = replay.CommandSequence(commands.commands[:n], commands.rejections[:n])
     meas = {s: v[:n] for s, v in meas.items()}
     if not np.any(meas["State"] == 2):
         raise IdentifyInputError(f"{trace.path}: node {node} was never ENABLED: the trace excites nothing")
@@ -145,7 +145,7 @@ def noise_realisations(commands, params, *, count: int = 32, seed: int = 0, fd: 
     the encoder is not dithered, so during a hold its quantisation error is a constant the fit cannot tell
     from a parameter's effect; where the trace sits on the encoder grid is unknown, and drawing it makes
     that error part of the spread instead of an unseen bias."""
-    from emulator import sim
+    from emulator import replay
 
     rng = np.random.default_rng(seed)
     step = max(float(params.enc_res), position_wire_step(fd))
@@ -153,10 +153,10 @@ def noise_realisations(commands, params, *, count: int = 32, seed: int = 0, fd: 
     out: dict[str, list[np.ndarray]] = {s: [] for s in FIT_SIGNALS}
     for c0 in range(0, count, 16):
         chunk = sets[c0 : c0 + 16]
-        noisy = sim.simulate_batch(
+        noisy = replay.simulate_batch(
             commands, chunk, seed=seed + 7919 * c0, quantize=True, fd=fd, signals=FIT_SIGNALS
         )
-        quiet = sim.simulate_batch(
+        quiet = replay.simulate_batch(
             commands, [q.replace(**QUIET) for q in chunk], quantize=False, fd=fd, signals=FIT_SIGNALS
         )
         for s in FIT_SIGNALS:
@@ -178,11 +178,11 @@ def position_wire_step(fd: bool = False) -> float:
 
 def seed_noise(commands, params, seed: int, fd: bool) -> dict[str, np.ndarray]:
     """The sensor-noise realisation of ``seed`` for a one-node device (unquantised): {signal: (ticks,)}."""
-    from emulator import sim
+    from emulator import replay
 
     sets = [params.replace(**NO_QUANT), params.replace(**QUIET)]
-    noisy = sim.simulate_batch(commands, sets[:1], seed=seed, quantize=False, fd=fd, signals=FIT_SIGNALS)
-    quiet = sim.simulate_batch(commands, sets[1:], seed=seed, quantize=False, fd=fd, signals=FIT_SIGNALS)
+    noisy = replay.simulate_batch(commands, sets[:1], seed=seed, quantize=False, fd=fd, signals=FIT_SIGNALS)
+    quiet = replay.simulate_batch(commands, sets[1:], seed=seed, quantize=False, fd=fd, signals=FIT_SIGNALS)
     return {s: noisy[s][:, 0] - quiet[s][:, 0] for s in FIT_SIGNALS}
 
 
@@ -231,9 +231,9 @@ class Problem:
         return np.concatenate(parts, axis=0)
 
     def run(self, thetas: list[np.ndarray], n: int) -> dict[str, np.ndarray]:
-        from emulator import sim
+        from emulator import replay
 
-        out = sim.simulate_batch(
+        out = replay.simulate_batch(
             commands_prefix(self.commands, n),
             [self.params_at(t) for t in thetas],
             quantize=False,
@@ -271,9 +271,9 @@ class Problem:
 
 def commands_prefix(commands, n: int):
     """The first n ticks of a CommandSequence."""
-    from emulator import sim
+    from emulator import replay
 
-    return sim.CommandSequence(commands.commands[:n], commands.rejections[:n])
+    return replay.CommandSequence(commands.commands[:n], commands.rejections[:n])
 
 
 def noise_sigma(noise: dict[str, np.ndarray], measured: dict[str, np.ndarray]) -> dict[str, float]:

@@ -233,7 +233,7 @@ def make_lockstep_trace(path, n: int = 300, params=None, seed: int = 7, enable_a
     square wave with holds (±0.2 mm, 50 ms each), which excites the pressures, friction and leakage."""
     import numpy as np
 
-    from emulator import sim
+    from emulator import replay
     from host_tools import traces
 
     codec = Codec()
@@ -251,7 +251,7 @@ def make_lockstep_trace(path, n: int = 300, params=None, seed: int = 7, enable_a
             )
         )
         robot.append(codec.encode("Sync", 0, {"SyncCounter": (t + 1) % 65536}))
-    res = sim.replay_commands(robot, [1], params=params, seed=seed, faults=faults)
+    res = replay.replay_commands(robot, [1], params=params, seed=seed, faults=faults)
     by_tick = res.by_tick()
     frames = []
     k = 0

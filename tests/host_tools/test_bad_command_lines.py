@@ -280,18 +280,18 @@ def test_allow_network_is_said_in_the_first_line(capsys, monkeypatch, tmp_path):
     """With --allow-network a wide group is accepted and the first line of output says so, also with -q.
     The bus is never opened here (opening is stopped before a socket exists): tests put no traffic on a
     network."""
+    from dbc import transport
     from dbc.transport import BusError
-    from emulator import app
-    from host_tools import buses
+    from emulator import run
 
     def refuse(*_a, **_k):
         raise BusError("not opened in this test")
 
-    monkeypatch.setattr(app.Run, "start", refuse)
+    monkeypatch.setattr(run.Run, "start", refuse)
     code, _, err = _call(emu_cli.main, ["run", "-q", "-i", "udp_multicast", "-c", "239.74.163.2",
                                         "--allow-network"], capsys)
     assert code == 1 and err.splitlines()[0].startswith("ieha-emu: warning: --allow-network: IPv4 group")
-    monkeypatch.setattr(buses, "open_bus", refuse)
+    monkeypatch.setattr(transport, "open_bus", refuse)
     code, _, err = _call(ctl_cli.main, ["record", "-q", "-i", "udp_multicast", "-c", "ff05::1e4a:10",
                                         "--allow-network", "-o", str(tmp_path / "r.blf")], capsys)
     assert code == 2 and err.splitlines()[0].startswith("ieha-ctl record: warning: --allow-network")
