@@ -14,7 +14,7 @@ def test_default_is_udp_multicast_without_vcan0(monkeypatch):
     monkeypatch.setattr(shared, "python_can_config", lambda: None)
     monkeypatch.setattr(shared, "VCAN_SYSFS", "/nonexistent/vcan0")
     s = resolve(nodes=[2, 3])
-    assert s.interface == "udp_multicast" and s.channel == buses.UDP_DEFAULT_GROUP == shared.UDP_DEFAULT_GROUP
+    assert s.interface == "udp_multicast" and s.channel == shared.UDP_DEFAULT_GROUP
     assert "no vcan0" in s.reason and s.nodes == [2, 3]
     assert isinstance(s, buses.BusSpec) and isinstance(s, shared.BusSpec)
 
@@ -70,7 +70,7 @@ def test_run_options_resolve_to_per_bus_nodes(monkeypatch):
          "--bus", "interface=udp_multicast,channel=ff11::1e4a:2,nodes=5;6,port=45002"]
     )  # fmt: skip
     first, extra = config_from_args(args).buses
-    assert (first.channel, first.nodes, first.kwargs) == (buses.UDP_DEFAULT_GROUP, [1, 2], {"port": 45001})
+    assert (first.channel, first.nodes, first.kwargs) == (shared.UDP_DEFAULT_GROUP, [1, 2], {"port": 45001})
     assert first.data_bitrate == shared.DEFAULT_DATA_BITRATE and "default" in first.reason
     assert (extra.channel, extra.nodes, extra.kwargs) == ("ff11::1e4a:2", [5, 6], {"port": 45002})
     assert first.fd and extra.fd  # --fd applies to the --bus buses too
