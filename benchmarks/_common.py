@@ -1,5 +1,5 @@
-"""What the process-level benchmarks share: a private udp_multicast bus, the command line of an
-``ieha-emu run`` on it, and a child's CPU time from wait4.
+"""What the benchmarks share: a private udp_multicast bus, the command line of an ``ieha-emu run`` on it,
+a child's CPU time from wait4, and the source tree of a baseline revision (``--baseline``).
 
 Imported by the scripts as ``_common`` (a script's own folder is first on ``sys.path``).
 """
@@ -10,9 +10,26 @@ import os
 import random
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 PY = sys.executable
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def baseline_tree(rev: str, dirs: tuple[str, ...], prefix: str) -> Path:
+    """``dirs`` of revision ``rev`` (``git archive``) under ``/tmp/<prefix>-<sha>``, extracted once: the
+    "before" side of a before/after run, imported by worker processes instead of the working tree."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", rev], capture_output=True,
+                         text=True, check=True).stdout.strip()  # fmt: skip
+    dest = Path(tempfile.gettempdir()) / f"{prefix}-{sha}"
+    if not all((dest / d).is_dir() for d in dirs):
+        dest.mkdir(parents=True, exist_ok=True)
+        arch = subprocess.run(["git", "-C", str(ROOT), "archive", sha, *dirs], capture_output=True,
+                              check=True).stdout  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
+    return dest
 
 
 def group_port(tag: int, *parts: int) -> tuple[str, int]:
@@ -47,3 +64,16 @@ def wait_cpu(p: subprocess.Popen, timeout: float | None = None) -> float:
     _, status, ru = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
     return ru.ru_utime + ru.ru_stime
+
+
+def iehaparams() -> type:
+    """``IEHAParams`` of the tree on ``sys.path``: a ``--baseline`` tree may predate the module's rename
+    (``firmware_model.params`` -> ``plant_params``). Decided by the files of the imported package, not by
+    trying the import: the editable install's finder would find the new name in the working tree."""
+    import importlib
+
+    import firmware_model
+
+    new = (Path(firmware_model.__file__).parent / "plant_params.py").is_file()
+    module = "firmware_model.plant_params" if new else "firmware_model.params"
+    return importlib.import_module(module).IEHAParams

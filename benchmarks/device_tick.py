@@ -38,11 +38,12 @@ import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+from _common import baseline_tree, iehaparams  # noqa: E402  (the script's own folder is on sys.path)
+
 FIGURES = ("tick_us", "plant_us", "sensors_us", "firmware_us", "glue_us", "tick_io_us", "codec_device_us",
            "codec_host_us", "total_us")  # fmt: skip
 
@@ -64,7 +65,7 @@ def measure(n: int, ticks: int, repeat: int) -> dict[str, float]:
 
     from dbc import Codec, E2EReceiver, E2ESender
     from firmware_model.device import DeviceBatch, NodeInput
-    from firmware_model.plant_params import IEHAParams
+    IEHAParams = iehaparams()
 
     nodes = list(range(1, n + 1))
     dev = DeviceBatch(nodes, IEHAParams(), seed=1)
@@ -196,15 +197,7 @@ def _worker(root: Path, args: argparse.Namespace) -> dict:
 
 
 def _baseline_tree(rev: str) -> Path:
-    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", rev], capture_output=True,
-                         text=True, check=True).stdout.strip()  # fmt: skip
-    dest = Path(tempfile.gettempdir()) / f"ieha-bench-{sha}"
-    if not (dest / "firmware_model").is_dir():
-        dest.mkdir(parents=True, exist_ok=True)
-        arch = subprocess.run(["git", "-C", str(ROOT), "archive", sha, "firmware_model", "dbc"],
-                              capture_output=True, check=True).stdout  # fmt: skip
-        subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
-    return dest
+    return baseline_tree(rev, ("firmware_model", "dbc"), "ieha-bench")
 
 
 def _median_of(results: list[dict]) -> dict:

@@ -33,7 +33,6 @@ import random
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,7 +43,7 @@ else:
     sys.path.insert(0, str(ROOT))
 CLOCK = time.perf_counter  # wall clock; --baseline workers use thread CPU time
 
-from _common import PY, emu_run_cmd, wait_cpu  # noqa: E402  (after the path set-up above)
+from _common import PY, baseline_tree, emu_run_cmd, iehaparams, wait_cpu  # noqa: E402  (after the path set-up above)
 from _common import group_port as _group_port  # noqa: E402
 
 
@@ -279,7 +278,7 @@ def plant_batch(n: int, seconds: float) -> dict:
     import numpy as np
 
     from firmware_model.plant import Plant
-    from firmware_model.plant_params import IEHAParams
+    IEHAParams = iehaparams()
     from firmware_model.types import DriveMode
 
     plant = Plant(IEHAParams(), n)
@@ -308,15 +307,7 @@ def inproc(seconds: float) -> dict:
 
 
 def _baseline_tree(rev: str) -> Path:
-    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", rev], capture_output=True,
-                         text=True, check=True).stdout.strip()  # fmt: skip
-    dest = Path(tempfile.gettempdir()) / f"ieha-tp-{sha}"
-    if not (dest / "emulator").is_dir():
-        dest.mkdir(parents=True, exist_ok=True)
-        arch = subprocess.run(["git", "-C", str(ROOT), "archive", sha, "emulator", "firmware_model", "dbc"],
-                              capture_output=True, check=True).stdout  # fmt: skip
-        subprocess.run(["tar", "-x", "-C", str(dest)], input=arch, check=True)
-    return dest
+    return baseline_tree(rev, ("emulator", "firmware_model", "dbc"), "ieha-tp")
 
 
 def _worker(root: Path, seconds: float) -> dict:
