@@ -24,11 +24,13 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from .errors import UsageError
+
 _F32 = struct.Struct("<f")
 _F64 = struct.Struct("<d")
 
 
-class EncodeError(ValueError):
+class EncodeError(UsageError):
     """A signal value cannot be put on the wire; ``reason`` is ``missing``, ``nan`` or ``out_of_range``."""
 
     def __init__(self, reason: str, signal: str, message: str, detail: str) -> None:

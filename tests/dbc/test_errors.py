@@ -15,9 +15,7 @@ PACKAGES = ("dbc", "emulator", "host_tools", "firmware_model")
 #: outside the family on purpose: firmware_model imports nothing of the project (pure)
 OUTSIDE = {"firmware_model.plant_params.ParamError"}
 #: defined in modules other work is changing at the same time; re-parented when those land
-PENDING = {
-    "dbc.fastcodec.EncodeError",  # -> EncodeError(UsageError)
-}
+PENDING: set[str] = set()  # classes still to re-parent (none)
 
 
 def _project_exceptions() -> dict[str, type]:
