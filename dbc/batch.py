@@ -354,6 +354,22 @@ class FrameBatch:
         blob = self.out.tobytes()
         return [blob[a:b] if s == 0 else None for (a, b), s in zip(self._slices, st, strict=True)]
 
+    def encode_some(self, vals: np.ndarray, k: int, period: np.ndarray, phase: np.ndarray,
+                    cols: Sequence[int]) -> list[tuple[int, bytes | None]]:  # fmt: skip
+        """Like :meth:`encode` when the caller knows the columns due at ``k`` (``cols``, ascending: a fixed
+        period): ``[(col, payload or None)]`` for those only (why: a 10 ms frame of 16 nodes has 1–2 due a
+        tick, and a list of 16 per tick is most of its cost)."""
+        kernel = self._kernel
+        if kernel is None:
+            kernel = self._kernel = self._compile(vals, period, phase)
+        self._cfg[0] = k
+        kernel(vals, self._isig, self._fsig, period, phase, self._counters, self._crc, self._table, self._cfg,
+               self.out, self.status)  # fmt: skip
+        st, out = self.status, self.out
+        res = [(i, out[i].tobytes() if st[i] == 0 else None) for i in cols]
+        self.any_failed = any(d is None for _, d in res)
+        return res
+
     def prepare(self, vals: np.ndarray, period: np.ndarray, phase: np.ndarray) -> None:
         """Compile (or load from numba's cache) the kernel for the arrays :meth:`encode` will get, so that
         the first tick of a realtime loop does not wait for the compiler."""

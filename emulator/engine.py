@@ -81,6 +81,10 @@ def _offset(frame: tuple[int, can.Message]) -> int:
     return frame[0]
 
 
+def _col_batch(x: tuple[int, int, Any]) -> tuple[int, int]:
+    return x[0], x[1]
+
+
 class Engine:
     """One bus's worth of devices (up to 16 nodes, one ``DeviceBatch``) behind the DBC protocol.
 
@@ -252,12 +256,10 @@ class Engine:
                            self.sender if f == "Feedback" else None, saturate=True)  # fmt: skip
             period = self._dividers if f == "Feedback" else np.full(len(self.nodes), every, dtype=np.int64)
             phase = np.zeros(len(self.nodes), dtype=np.int64) if f == "Feedback" else nodes
-            # Diagnostics / Heartbeat: is any node due at k % every (no kernel call on the other ticks)
-            due = (
-                None
-                if f == "Feedback"
-                else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
-            )
+            # Diagnostics / Heartbeat: the node columns due at k % every (none: no kernel call that tick)
+            due = None if f == "Feedback" else [
+                [i for i, n in enumerate(self.nodes) if (t + n) % every == 0] for t in range(every)
+            ]  # fmt: skip
             b.prepare(self._src, period, phase)  # compiled now, not in the first tick of a loop
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
 
@@ -505,18 +507,35 @@ class Engine:
         per frame (events), the cyclic ones from the batched encoders."""
         io, src = self.io, self._src
         self._fill()
-        due: list[tuple[str, list[Any]]] = []
-        for f, b, period, phase, any_due, make in self._batches:
-            if any_due is not None and not any_due[k % len(any_due)]:
+        due: list[list[Any]] = []  # per batch due this tick: a message (or None) per node column
+        extra: list[tuple[int, int, can.Message]] = []  # (column, batch, message) of the sparse batches
+        for j, (f, b, period, phase, cols_at, make) in enumerate(self._batches):
+            if cols_at is None:
+                payloads = b.encode(src, k, period, phase)
+                if payloads:
+                    due.append(self._messages(f, b, payloads, make))
                 continue
-            payloads = b.encode(src, k, period, phase)
-            if payloads:
-                due.append((f, self._messages(f, b, payloads, make)))
-        if not (io.param_responses or np.count_nonzero(io.n_emerg)):  # the usual tick: no events
-            if len(due) == 1:
-                return [(0, m) for m in due[0][1] if m is not None]
-            per_node = zip(*(msgs for _, msgs in due), strict=True)  # Feedback, Diagnostics, Heartbeat
-            return [(0, m) for ms in per_node for m in ms if m is not None]
+            cols = cols_at[k % len(cols_at)]
+            if not cols:
+                continue
+            some = b.encode_some(src, k, period, phase, cols)
+            ok = [(i, j, make(b.frame_ids[i], data)) for i, data in some if data is not None]
+            if ok:
+                self.counters[self._tx_key[f]] += len(ok)
+            if b.any_failed:
+                self._failed(f, b)
+            extra += ok
+        events = io.param_responses or np.count_nonzero(io.n_emerg)
+        if not events and len(due) == 1 and (not self._batches[0][4]) and None not in due[0]:
+            frames = [(0, m) for m in due[0]]  # every node's Feedback, the sparse frames after their node's
+            if extra:
+                extra.sort(key=_col_batch)
+                for x, (i, _, m) in enumerate(extra):
+                    frames.insert(i + 1 + x, (0, m))
+            return frames
+        per_batch = due if not extra else due + self._columns(extra)
+        if not events:  # Feedback, Diagnostics, Heartbeat per node
+            return [(0, m) for ms in zip(*per_batch, strict=True) for m in ms if m is not None]
         frames: list[tuple[int, can.Message]] = []
         enc = self._enc
         n_emerg, emerg, presp = io.n_emerg.tolist(), io.emerg, io.param_responses
@@ -525,11 +544,18 @@ class Engine:
                 enc(frames, em_s, {"FaultCode": int(emerg[i, j, 0]), "FaultData": float(emerg[i, j, 1])})
             for pr in presp.get(n, ()):
                 enc(frames, pr_s, pr)
-            for _, msgs in due:
+            for msgs in per_batch:
                 m = msgs[i]
                 if m is not None:
                     frames.append((0, m))
         return frames
+
+    def _columns(self, extra: list[tuple[int, int, can.Message]]) -> list[list[Any]]:
+        """The sparse batches' messages as one list per batch (in batch order), None where none."""
+        by: dict[int, list[Any]] = {}
+        for i, j, m in extra:
+            by.setdefault(j, [None] * len(self.nodes))[i] = m
+        return [by[j] for j in sorted(by)]
 
     def _messages(self, function: str, b: FrameBatch, payloads: list, make: Any) -> list[Any]:
         """can.Messages of a batch's payloads (None where not due or not encodable, counted as the
@@ -542,10 +568,13 @@ class Engine:
         ok = len(out) - out.count(None)
         if ok:
             self.counters[self._tx_key[function]] += ok
+        self._failed(function, b)
+        return out
+
+    def _failed(self, function: str, b: FrameBatch) -> None:
         for i in b.failed():  # as the per-frame path counts an encode error
             self.counters["tx.encode_error." + function] += 1
             self.last_encode_error = f"{function} node {b.nodes[i]}: {b.error(i, self._src)}"
-        return out
 
     def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
         r, function, node, key = spec
