@@ -226,6 +226,11 @@ class Engine:
             else:
                 r = rx_route(self.codec, fn, node, self.receivers.get(node))
                 route[fid] = (_RX_CODE[fn], node, r, self._col.get(node, -1))
+        # Command IDs of hosted nodes: (node column, wire-cache key classic, FD) for _receive's fast path
+        self._cmd_fast = {
+            fid: (r[3], (fid, False, self._cmd.length), (fid, True, self._cmd.length))
+            for fid, r in route.items() if r[0] == _RX_COMMAND
+        }  # fmt: skip
         return route
 
     def _tx_spec(self, function: str, node: int) -> tuple:
@@ -381,9 +386,37 @@ class Engine:
         q_data, q_col = batch.queue
         add_data, add_col = q_data.append, q_col.append
         refresh = self.WIRE_REFRESH
+        fast_get, length, exact = self._cmd_fast.get, batch.length, self._wire_exact
         n_frames = n_own = n_foreign = n_other = n_cmd = 0
         wire = 0
         for msg in frames_in:
+            try:  # the usual frame: a Command of a hosted node the batch takes (as take(), no side effect)
+                f = fast_get(msg.arbitration_id) if msg.is_extended_id is False else None
+                if f is not None:
+                    fd, data = msg.is_fd, msg.data
+                    cls = data.__class__
+                    if not ((fd is False or fd is True) and not (msg.is_remote_frame or msg.is_error_frame)
+                            and (cls is bytearray or cls is bytes) and len(data) == length
+                            and msg.dlc == length):  # fmt: skip
+                        f = None
+                    msg.timestamp  # noqa: B018 - as take()
+            except Exception:
+                f = None
+            if f is not None:
+                n_frames += 1
+                key = f[2] if fd else f[1]
+                entry = cache.get(key)
+                if entry is None or entry[1] >= refresh:
+                    try:
+                        wire += exact(msg, key)
+                    except Exception:
+                        pass
+                else:
+                    entry[1] += 1
+                    wire += entry[0]
+                add_data(data)
+                add_col(f[0])
+                continue
             try:
                 aid = int(msg.arbitration_id)
                 ext = bool(msg.is_extended_id)
