@@ -251,6 +251,8 @@ class Engine:
         cycle, staggered by node ID."""
         nodes = np.array(self.nodes, dtype=np.int64)
         self._batches: list[tuple[str, FrameBatch, np.ndarray, np.ndarray, Any, Any]] = []
+        self._keys: list[list[tuple[int, bool, int]]] = []
+        self._tx_keys: list[tuple[int, bool, int]] | None = None
         for f in ("Feedback", "Diagnostics", "Heartbeat"):
             if not self._has(f, self.nodes[0]):
                 continue
@@ -267,6 +269,7 @@ class Engine:
             ]  # fmt: skip
             b.prepare(self._src, period, phase)  # compiled now, not in the first tick of a loop
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
+            self._keys.append([(fid, b.is_fd, b.length) for fid in b.frame_ids])  # as wire_ns keys them
 
     @property
     def outputs(self) -> dict[int, NodeOutput]:
@@ -318,7 +321,8 @@ class Engine:
 
     def tick(self, frames_in: Sequence[can.Message] = ()) -> list[can.Message]:
         """One device tick: decode ``frames_in``, run the devices, return the frames to send, in order."""
-        return [m for _, m in self.tick_scheduled(frames_in)]
+        frames, plain = self._step(frames_in)
+        return frames if plain else [m for _, m in frames]
 
     def tick_scheduled(self, frames_in: Sequence[can.Message] = ()) -> list[tuple[int, can.Message]]:
         """Like :meth:`tick`, with each frame's send offset [ns] after the start of the tick (0 = now).
@@ -326,6 +330,12 @@ class Engine:
         Offsets come from transmit faults (sub-tick delay, jitter) and ``bus_timing``; frames delayed past
         the tick are held and come out of a later tick.
         """
+        frames, plain = self._step(frames_in)
+        return [(0, m) for m in frames] if plain else frames
+
+    def _step(self, frames_in: Sequence[can.Message]) -> tuple[list[Any], bool]:
+        """The tick: (its messages, True) when all go now (the usual tick: no transmit fault, no pacing),
+        else ((offset, message) list, False)."""
         k = self.tick_count  # the device tick about to run (0-based, = time in ticks)
         io = self.io
         self._receive(frames_in)
@@ -350,6 +360,21 @@ class Engine:
                 self.receivers[n].max_delta = self._max_delta(n)
                 self._dividers[i] = self._divider(n)  # FeedbackRateDivider may have been written
         frames = self._encode(k)
+        keys = self._tx_keys  # the wire-cache keys of a plain message list, from _encode
+        if keys is not None and not self.faults and not self.bus_timing:
+            wire, cache, refresh = 0, self._wire_cache, self.WIRE_REFRESH
+            for key, msg in zip(keys, frames, strict=True):
+                entry = cache.get(key)
+                if entry is None or entry[1] >= refresh:
+                    wire += self._wire_exact(msg, key)
+                else:
+                    entry[1] += 1
+                    wire += entry[0]
+            self.tx_wire_ns += wire
+            self.counters["tx.frames"] += len(frames)
+            return frames, True
+        if keys is not None:
+            frames = [(0, m) for m in frames]
         if self.faults:
             frames = engine_faults.apply_tx(self, k, frames)
             held = self._held
@@ -372,7 +397,7 @@ class Engine:
                 wire += entry[0]
         self.tx_wire_ns += wire
         self.counters["tx.frames"] += len(frames)
-        return frames
+        return frames, False
 
     # ------------------------------------------------------------------ receive
     def _receive(self, frames_in: Sequence[can.Message]) -> None:
@@ -535,9 +560,10 @@ class Engine:
             self.last_sync_counter = sc
 
     # ------------------------------------------------------------------ transmit
-    def _encode(self, k: int) -> list[tuple[int, can.Message]]:
+    def _encode(self, k: int) -> list[Any]:
         """The tick's frames, per node in ``_TX_ORDER`` (nodes ascending): Emergency and ParamResponse
-        per frame (events), the cyclic ones from the batched encoders."""
+        per frame (events), the cyclic ones from the batched encoders. (offset 0, message) pairs; on the
+        usual tick (every Feedback, no event) the messages only, their wire-cache keys in ``_tx_keys``."""
         io, src = self.io, self._src
         self._fill()
         due: list[list[Any]] = []  # per batch due this tick: a message (or None) per node column
@@ -560,12 +586,15 @@ class Engine:
             extra += ok
         events = io.param_responses or np.count_nonzero(io.n_emerg)
         if not events and len(due) == 1 and (not self._batches[0][4]) and None not in due[0]:
-            frames = [(0, m) for m in due[0]]  # every node's Feedback, the sparse frames after their node's
-            if extra:
+            frames, keys = due[0], self._keys[0].copy()  # every node's Feedback; the sparse frames after
+            if extra:  # their node's
                 extra.sort(key=_col_batch)
-                for x, (i, _, m) in enumerate(extra):
-                    frames.insert(i + 1 + x, (0, m))
+                for x, (i, j, m) in enumerate(extra):
+                    frames.insert(i + 1 + x, m)
+                    keys.insert(i + 1 + x, self._keys[j][i])
+            self._tx_keys = keys
             return frames
+        self._tx_keys = None
         per_batch = due if not extra else due + self._columns(extra)
         if not events:  # Feedback, Diagnostics, Heartbeat per node
             return [(0, m) for ms in zip(*per_batch, strict=True) for m in ms if m is not None]
