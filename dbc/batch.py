@@ -28,7 +28,8 @@ from .fastcodec import EncodeError, _sig_info, _signal_groups
 if TYPE_CHECKING:
     from .codec import Codec
 
-__all__ = ["KERNEL_REASONS", "BatchReceiver", "BatchSender", "CommandBatch", "FrameBatch"]
+__all__ = ["KERNEL_REASONS", "BatchReceiver", "BatchSender", "CommandBatch", "FrameBatch", "message_factory",
+           "messages_factory"]  # fmt: skip
 
 #: the decode kernel's verdict codes, as ``dbc.codec.Reason`` strings
 KERNEL_REASONS = ("crc", "counter", "out_of_range", "nan", "malformed")
@@ -337,12 +338,20 @@ class FrameBatch:
     def encode(self, vals: np.ndarray, k: int, period: np.ndarray, phase: np.ndarray) -> list[bytes | None]:
         """Payloads of node columns due at tick ``k`` (``(k + phase) % period == 0``); ``[]`` when none is
         due, else one entry per node: bytes, or None (not due, or not encodable: see :meth:`error`)."""
+        return self.payloads(self.run(vals, k, period, phase))
+
+    def run(self, vals: np.ndarray, k: int, period: np.ndarray, phase: np.ndarray) -> int:
+        """The kernel of :meth:`encode` alone: the number of frames encoded into :attr:`out` (all due and
+        encoded: ``len(nodes)``); :meth:`payloads` of that number gives what :meth:`encode` returns."""
         kernel = self._kernel
         if kernel is None:
             kernel = self._kernel = self._compile(vals, period, phase)
         self._cfg[0] = k
-        done = kernel(vals, self._isig, self._fsig, period, phase, self._counters, self._crc, self._table,
+        return kernel(vals, self._isig, self._fsig, period, phase, self._counters, self._crc, self._table,
                       self._cfg, self.out, self.status)  # fmt: skip
+
+    def payloads(self, done: int) -> list[bytes | None]:
+        """:meth:`encode`'s result after :meth:`run` returned ``done``."""
         if done == len(self._slices):
             self.any_failed = False
             blob = self.out.tobytes()
@@ -402,6 +411,39 @@ class FrameBatch:
         return EncodeError(
             "out_of_range", name, self._msgs[col], f"{v!r} outside [{info['min']}, {info['max']}]"
         )
+
+
+def messages_factory(is_fd: bool, brs: bool) -> Callable[[Sequence[int], bytearray, int], list[Any]]:
+    """``many(arbitration_ids, blob, length) -> [can.Message]``: frame i carries bytes ``i·length`` to
+    ``(i+1)·length`` of ``blob`` (a fresh bytearray), attributes as :func:`message_factory`'s (why: one
+    loop and no bytes copy per frame, for the frames of every node of a batch)."""
+    import can
+
+    new = can.Message.__new__
+    cls = can.Message
+
+    def many(aids: Sequence[int], blob: bytearray, length: int) -> list[Any]:
+        out = []
+        a = 0
+        for aid in aids:
+            m = new(cls)
+            m.timestamp = 0.0
+            m.arbitration_id = aid
+            m.is_extended_id = False
+            m.is_remote_frame = False
+            m.is_error_frame = False
+            m.channel = None
+            m.is_fd = is_fd
+            m.is_rx = True
+            m.bitrate_switch = brs
+            m.error_state_indicator = False
+            m.data = blob[a : a + length]
+            m.dlc = length
+            a += length
+            out.append(m)
+        return out
+
+    return many
 
 
 def message_factory(is_fd: bool, brs: bool) -> Callable[[int, bytes], Any]:

@@ -46,7 +46,7 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
+from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory, messages_factory
 from dbc.codec import Codec, EncodeError
 from dbc.routes import tx_route
 from firmware_model.device import DeviceBatch, NodeOutput
@@ -225,6 +225,7 @@ class Engine:
         nodes = np.array(self.nodes, dtype=np.int64)
         self._batches: list[tuple[str, FrameBatch, np.ndarray, np.ndarray, Any, Any]] = []
         self._keys: list[list[tuple[int, bool, int]]] = []
+        self._many: list[Any] = []
         self._tx_keys: list[tuple[int, bool, int]] | None = None
         for f in ("Feedback", "Diagnostics", "Heartbeat"):
             if not self._has(f, self.nodes[0]):
@@ -243,6 +244,7 @@ class Engine:
             b.prepare(self._src, period, phase)  # compiled now, not in the first tick of a loop
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
             self._keys.append([(fid, b.is_fd, b.length) for fid in b.frame_ids])  # as wire_ns keys them
+            self._many.append(messages_factory(b.is_fd, b.brs))
 
     @property
     def outputs(self) -> dict[int, NodeOutput]:
@@ -388,7 +390,13 @@ class Engine:
         extra: list[tuple[int, int, can.Message]] = []  # (column, batch, message) of the sparse batches
         for j, (f, b, period, phase, cols_at, make) in enumerate(self._batches):
             if cols_at is None:
-                payloads = b.encode(src, k, period, phase)
+                done = b.run(src, k, period, phase)
+                if done == len(b.nodes):  # every node due and encoded (the usual Feedback)
+                    b.any_failed = False
+                    self.counters[self._tx_key[f]] += done
+                    due.append(self._many[j](b.frame_ids, bytearray(b.out), b.length))
+                    continue
+                payloads = b.payloads(done)
                 if payloads:
                     due.append(self._messages(f, b, payloads, make))
                 continue
