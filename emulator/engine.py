@@ -5,8 +5,9 @@ Every runner (realtime, lockstep, fast) and the in-process API call :meth:`Engin
 arrival order. Nothing here reads a clock or touches a bus, so a recorded frame sequence replays into a new
 Engine bit-exactly (``emulator.sim.replay_commands``).
 
-Receive side (never raises on any input): each frame is decoded by the DBC codec with the E2E receiver
-state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its own N). The tick's
+Receive side (``emulator.engine_rx``; never raises on any input): each frame is decoded by the DBC codec
+with the E2E receiver state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its
+own N). The tick's
 ordinary Commands are decoded together by ``dbc.batch.CommandBatch`` straight into the device's input
 arrays (DEVICE_IO: ``device.io``); any frame it cannot take goes through the per-frame route, in arrival
 order and on the same E2E state, so every verdict is the codec's.
@@ -100,7 +101,10 @@ class Engine:
     per frame is 1.6 % of a core): each received standard ID maps to what it is for this Engine and, for
     Command and SYNC, to the codec's compiled route with that node's E2E receiver; each transmitted
     (function, node) to its compiled route with the E2E sender (:mod:`dbc.routes`: frames the compiled path
-    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's).
+    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's). The
+    usual frame and tick take shorter paths with the same results (tests/emulator/test_engine_paths.py): a
+    Command the batch takes is queued after one lookup (:mod:`emulator.engine_rx`), and a tick with every
+    Feedback, no event, no transmit fault and no pacing returns its messages with wire-cache keys known.
     """
 
     def __init__(
