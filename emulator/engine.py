@@ -398,7 +398,7 @@ class Engine:
                 if done == len(b.nodes):  # every node due and encoded (the usual Feedback)
                     b.any_failed = False
                     self.counters[self._tx_key[f]] += done
-                    due.append(self._many[j](b.frame_ids, bytearray(b.out), b.length))
+                    due.append(self._many[j](b.frame_ids, bytearray(b.out.tobytes()), b.length))
                     continue
                 payloads = b.payloads(done)
                 if payloads:
