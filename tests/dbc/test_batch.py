@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
+from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory, messages_factory
 from dbc.codec import Codec, E2EReceiver, E2ESender, EncodeError
 from dbc.routes import rx_route, tx_route
 
@@ -245,6 +245,51 @@ def test_messages_have_exactly_the_constructors_fields(fd):
             assert getattr(a, name) == getattr(b, name), name
             assert type(getattr(a, name)) is type(getattr(b, name)), name
     assert a.data is not data
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_messages_of_a_blob_are_the_factorys_one_by_one(fd):
+    info = CODECS[fd].message("Feedback", 3)
+    is_fd, brs = info.is_fd, info.brs and info.is_fd
+    make, many = message_factory(is_fd, brs), messages_factory(is_fd, brs)
+    blob = bytearray(range(3 * info.length))
+    ids = [0x181, 0x183, 0x190]
+    got = many(ids, blob, info.length)
+    for i, (a, fid) in enumerate(zip(got, ids, strict=True)):
+        b = make(fid, bytes(blob[i * info.length : (i + 1) * info.length]))
+        for name in can.Message.__slots__:
+            if name != "__weakref__":
+                assert getattr(a, name) == getattr(b, name), name
+                assert type(getattr(a, name)) is type(getattr(b, name)), name
+    got[0].data[0] ^= 0xFF  # each frame owns its bytes
+    assert blob[0] == 0 and got[1].data[0] == info.length
+
+
+@pytest.mark.parametrize("fd,function", KINDS, ids=[f"{'fd' if fd else 'classic'}-{f}" for fd, f in KINDS])
+@SLOW
+@given(data=st.data())
+def test_encode_some_is_encode_of_the_due_columns(fd, function, data):
+    """``encode_some`` with the due columns of a fixed period gives encode's payloads (and E2E counters)
+    for those columns, None where encode has None, and the same errors."""
+    codec = CODECS[fd]
+    src = _sources(codec, function)
+    e2e = codec.message(function, 1).e2e
+    senders = [BatchSender(function, NODES) if e2e else None for _ in range(2)]
+    a, b = (FrameBatch(codec, function, NODES, src, s) for s in senders)
+    every = data.draw(st.integers(1, 4))
+    period = np.full(len(NODES), every, dtype=np.int64)
+    phase = np.array(NODES, dtype=np.int64)
+    for k in range(data.draw(st.integers(1, 8))):
+        vals = np.array([data.draw(st.lists(wild, min_size=3, max_size=3)) for _ in src])
+        cols = [i for i, n in enumerate(NODES) if (k + n) % every == 0]
+        full = a.encode(vals, k, period, phase)
+        some = b.encode_some(vals, k, period, phase, cols)
+        assert [c for c, _ in some] == cols
+        assert all(d == full[c] for c, d in some)
+        assert b.failed() == a.failed() and b.any_failed == a.any_failed
+        assert [str(b.error(c, vals)) for c in cols] == [str(a.error(c, vals)) for c in cols]
+        if e2e:
+            assert senders[0].counters.tolist() == senders[1].counters.tolist()
 
 
 def test_receiver_arrays_are_the_batchs_and_other_keys_are_kept_apart():
