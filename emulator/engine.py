@@ -5,8 +5,9 @@ Every runner (realtime, lockstep, fast) and the in-process API call :meth:`Engin
 arrival order. Nothing here reads a clock or touches a bus, so a recorded frame sequence replays into a new
 Engine bit-exactly (``emulator.replay.replay_commands``).
 
-Receive side (never raises on any input): each frame is decoded by the DBC codec with the E2E receiver
-state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its own N). The tick's
+Receive side (``emulator.engine_rx``; never raises on any input): each frame is decoded by the DBC codec
+with the E2E receiver state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its
+own N). The tick's
 ordinary Commands are decoded together by ``dbc.batch.CommandBatch`` straight into the device's input
 arrays (DEVICE_IO: ``device.io``); any frame it cannot take goes through the per-frame route, in arrival
 order and on the same E2E state, so every verdict is the codec's.
@@ -46,25 +47,22 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory
-from dbc.codec import Codec, Decoded, EncodeError
-from dbc.routes import rx_route, tx_route
+from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory, messages_factory
+from dbc.codec import Codec, EncodeError
+from dbc.routes import tx_route
 from firmware_model.device import DeviceBatch, NodeOutput
 from firmware_model.firmware import REJECTION_REASONS
 from firmware_model.firmware_params import ParamRequest
 from firmware_model.plant_params import IEHAParams
 
-from . import bustiming, engine_faults, engine_io
+from . import bustiming, engine_faults, engine_io, engine_rx
 from .faults import Fault
 from .metrics import Counters
 
-RX_FUNCTIONS = ("Command", "ParamRequest", "Sync")
+RX_FUNCTIONS = engine_rx.RX_FUNCTIONS
 TX_FUNCTIONS = ("Emergency", "Feedback", "Diagnostics", "ParamResponse", "Heartbeat")
 _CODECS: dict[bool, Codec] = {}
 
-# What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
-_RX_OWN, _RX_DEVICE, _RX_NODE, _RX_COMMAND, _RX_PARAM, _RX_SYNC = range(6)
-_RX_CODE = {"Command": _RX_COMMAND, "ParamRequest": _RX_PARAM, "Sync": _RX_SYNC}
 _TX_ORDER = ("Emergency", "ParamResponse", "Feedback", "Diagnostics", "Heartbeat")  # per node, as _encode
 
 
@@ -79,6 +77,10 @@ def shared_codec(fd: bool = False) -> Codec:
 
 def _offset(frame: tuple[int, can.Message]) -> int:
     return frame[0]
+
+
+def _col_batch(x: tuple[int, int, Any]) -> tuple[int, int]:
+    return x[0], x[1]
 
 
 class Engine:
@@ -99,7 +101,10 @@ class Engine:
     per frame is 1.6 % of a core): each received standard ID maps to what it is for this Engine and, for
     Command and SYNC, to the codec's compiled route with that node's E2E receiver; each transmitted
     (function, node) to its compiled route with the E2E sender (:mod:`dbc.routes`: frames the compiled path
-    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's).
+    cannot take go through ``dbc.codec`` itself, so every verdict and every byte is the codec's). The
+    usual frame and tick take shorter paths with the same results (tests/emulator/test_engine_paths.py): a
+    Command the batch takes is queued after one lookup (:mod:`emulator.engine_rx`), and a tick with every
+    Feedback, no event, no transmit fault and no pacing returns its messages with wire-cache keys known.
     """
 
     def __init__(
@@ -175,7 +180,7 @@ class Engine:
         self._device_faults_seen = False
         self._f_ext_pending: set[int] = set()
         self._preq: dict[int, list[ParamRequest]] = {}
-        self._route = self._rx_routes()
+        self._route = engine_rx.routes(self)
         self._tx_specs = {n: tuple(self._tx_spec(f, n) for f in _TX_ORDER) for n in self.nodes}
         self._tx_batches()
         self._fill = engine_io.filler(self._src, self.io, self._tick_mod)
@@ -205,25 +210,6 @@ class Engine:
         sig = self.codec.message(function, self.nodes[0]).cantools.get_signal_by_name(signal)
         return int(sig.maximum) + 1
 
-    def _rx_routes(self) -> dict[int, tuple]:
-        """Standard ID -> (kind, node[, the codec's compiled route: ``decode(msg) -> SI dict | reason``])."""
-        hosted = set(self.nodes)
-        route: dict[int, tuple] = {}
-        for info in self.codec.messages():
-            fid, fn, node = info.frame_id, info.function, info.node
-            if fid in self._own_ids:
-                route[fid] = (_RX_OWN, node)
-            elif fn not in RX_FUNCTIONS:
-                route[fid] = (_RX_DEVICE, node)
-            elif fn != "Sync" and node not in hosted:
-                route[fid] = (_RX_NODE, node)
-            elif fn == "ParamRequest":
-                route[fid] = (_RX_PARAM, node)
-            else:
-                r = rx_route(self.codec, fn, node, self.receivers.get(node))
-                route[fid] = (_RX_CODE[fn], node, r, self._col.get(node, -1))
-        return route
-
     def _tx_spec(self, function: str, node: int) -> tuple:
         """(the codec's compiled route or None if the profile has no such frame, function, node, counter
         key) of one transmitted frame. Only Feedback carries E2E; ParamValue is in the parameter's unit."""
@@ -242,6 +228,9 @@ class Engine:
         cycle, staggered by node ID."""
         nodes = np.array(self.nodes, dtype=np.int64)
         self._batches: list[tuple[str, FrameBatch, np.ndarray, np.ndarray, Any, Any]] = []
+        self._keys: list[list[tuple[int, bool, int]]] = []
+        self._many: list[Any] = []
+        self._tx_keys: list[tuple[int, bool, int]] | None = None
         for f in ("Feedback", "Diagnostics", "Heartbeat"):
             if not self._has(f, self.nodes[0]):
                 continue
@@ -252,14 +241,14 @@ class Engine:
                            self.sender if f == "Feedback" else None, saturate=True)  # fmt: skip
             period = self._dividers if f == "Feedback" else np.full(len(self.nodes), every, dtype=np.int64)
             phase = np.zeros(len(self.nodes), dtype=np.int64) if f == "Feedback" else nodes
-            # Diagnostics / Heartbeat: is any node due at k % every (no kernel call on the other ticks)
-            due = (
-                None
-                if f == "Feedback"
-                else [any((t + n) % every == 0 for n in self.nodes) for t in range(every)]
-            )
+            # Diagnostics / Heartbeat: the node columns due at k % every (none: no kernel call that tick)
+            due = None if f == "Feedback" else [
+                [i for i, n in enumerate(self.nodes) if (t + n) % every == 0] for t in range(every)
+            ]  # fmt: skip
             b.prepare(self._src, period, phase)  # compiled now, not in the first tick of a loop
             self._batches.append((f, b, period, phase, due, message_factory(b.is_fd, b.brs)))
+            self._keys.append([(fid, b.is_fd, b.length) for fid in b.frame_ids])  # as wire_ns keys them
+            self._many.append(messages_factory(b.is_fd, b.brs))
 
     @property
     def outputs(self) -> dict[int, NodeOutput]:
@@ -311,7 +300,8 @@ class Engine:
 
     def tick(self, frames_in: Sequence[can.Message] = ()) -> list[can.Message]:
         """One device tick: decode ``frames_in``, run the devices, return the frames to send, in order."""
-        return [m for _, m in self.tick_scheduled(frames_in)]
+        frames, plain = self._step(frames_in)
+        return frames if plain else [m for _, m in frames]
 
     def tick_scheduled(self, frames_in: Sequence[can.Message] = ()) -> list[tuple[int, can.Message]]:
         """Like :meth:`tick`, with each frame's send offset [ns] after the start of the tick (0 = now).
@@ -319,6 +309,12 @@ class Engine:
         Offsets come from transmit faults (sub-tick delay, jitter) and ``bus_timing``; frames delayed past
         the tick are held and come out of a later tick.
         """
+        frames, plain = self._step(frames_in)
+        return [(0, m) for m in frames] if plain else frames
+
+    def _step(self, frames_in: Sequence[can.Message]) -> tuple[list[Any], bool]:
+        """The tick: (its messages, True) when all go now (the usual tick: no transmit fault, no pacing),
+        else ((offset, message) list, False)."""
         k = self.tick_count  # the device tick about to run (0-based, = time in ticks)
         io = self.io
         self._receive(frames_in)
@@ -343,6 +339,21 @@ class Engine:
                 self.receivers[n].max_delta = self._max_delta(n)
                 self._dividers[i] = self._divider(n)  # FeedbackRateDivider may have been written
         frames = self._encode(k)
+        keys = self._tx_keys  # the wire-cache keys of a plain message list, from _encode
+        if keys is not None and not self.faults and not self.bus_timing:
+            wire, cache, refresh = 0, self._wire_cache, self.WIRE_REFRESH
+            for key, msg in zip(keys, frames, strict=True):
+                entry = cache.get(key)
+                if entry is None or entry[1] >= refresh:
+                    wire += self._wire_exact(msg, key)
+                else:
+                    entry[1] += 1
+                    wire += entry[0]
+            self.tx_wire_ns += wire
+            self.counters["tx.frames"] += len(frames)
+            return frames, True
+        if keys is not None:
+            frames = [(0, m) for m in frames]
         if self.faults:
             frames = engine_faults.apply_tx(self, k, frames)
             held = self._held
@@ -365,158 +376,58 @@ class Engine:
                 wire += entry[0]
         self.tx_wire_ns += wire
         self.counters["tx.frames"] += len(frames)
-        return frames
+        return frames, False
 
     # ------------------------------------------------------------------ receive
-    def _receive(self, frames_in: Sequence[can.Message]) -> None:
-        """Decode the tick's frames into the device's input arrays (never raises): Commands the batch
-        takes are queued and decoded together; any other Command first decodes the queue (arrival order),
-        then goes through the per-frame route, whose verdict lands in the same arrays."""
-        # the hot path of every tick: plain local counts, folded into the counters once at the end
-        c = self.counters
-        route, cache, batch = self._route, self._wire_cache, self._cmd
-        take = batch.take
-        q_data, q_col = batch.queue
-        add_data, add_col = q_data.append, q_col.append
-        refresh = self.WIRE_REFRESH
-        n_frames = n_own = n_foreign = n_other = n_cmd = 0
-        wire = 0
-        for msg in frames_in:
-            try:
-                aid = int(msg.arbitration_id)
-                ext = bool(msg.is_extended_id)
-            except Exception:
-                c["rx.malformed"] += 1
-                continue
-            n_frames += 1
-            r = None if ext else route.get(aid)
-            if r is not None and r[0] == _RX_OWN:
-                n_own += 1  # not our echo (the runner drops those): a duplicate node or a spoofer
-                self.foreign_on_own_id[r[1]] += 1
-            try:  # wire_ns, inlined; a frame python-can cannot even describe has none
-                key = (msg.arbitration_id, msg.is_fd, len(msg.data))
-                entry = cache.get(key)
-                if entry is None or entry[1] >= refresh:
-                    wire += self._wire_exact(msg, key)
-                else:
-                    entry[1] += 1
-                    wire += entry[0]
-            except Exception:
-                pass
-            if r is None:
-                n_foreign += 1
-                continue
-            kind = r[0]
-            if kind == _RX_OWN:
-                continue
-            if kind == _RX_COMMAND:
-                try:
-                    data = take(msg)
-                except Exception:
-                    data = None
-                if data is not None:
-                    add_data(data)
-                    add_col(r[3])
-                    continue
-                batch.flush()
-                res = r[2](msg)
-                if res.__class__ is dict:
-                    if batch.accept(r[3], res):
-                        c["rx.command_superseded"] += 1
-                    n_cmd += 1
-                else:
-                    c["rx.rejected." + res] += 1
-                    c["e2e.Command." + res] += 1
-                    batch.reject(r[3], res)
-            elif kind == _RX_NODE:
-                n_other += 1
-            elif kind == _RX_DEVICE:
-                c["rx.other_device"] += 1
-            elif kind == _RX_SYNC:
-                res = r[2](msg)
-                if res.__class__ is dict:
-                    self._on_sync(res)
-                else:
-                    c["rx.rejected." + res] += 1
-                    c["e2e.Sync." + res] += 1
-            else:
-                self._param_request(msg, r[1])
-        batch.flush()
-        rejected, valid, superseded = batch.take_totals()
-        if valid or rejected:
-            n_cmd += valid
-            if superseded:
-                c["rx.command_superseded"] += superseded
-            for reason, v in rejected.items():
-                c["rx.rejected." + reason] += v
-                c["e2e.Command." + reason] += v
-        if n_frames:
-            c["rx.frames"] += n_frames
-            self.rx_wire_ns += wire
-            if n_own:
-                c["rx.foreign_on_own_id"] += n_own
-            if n_foreign:
-                c["rx.foreign"] += n_foreign
-            if n_other:
-                c["rx.other_node"] += n_other
-            if n_cmd:
-                c["rx.command"] += n_cmd
-
-    def _param_request(self, msg: Any, node: int) -> None:
-        c = self.counters
-        res = self.codec.decode(msg)
-        if res.__class__ is not Decoded:
-            reason = str(getattr(res, "reason", "malformed"))
-            c["rx.rejected." + reason] += 1
-            c["e2e.ParamRequest." + reason] += 1
-            if getattr(res, "signal", None) != "ParamValue":
-                return
-            # a NaN/±inf value: index and access are intact, so the firmware answers (READ OK, WRITE
-            # OUT_OF_RANGE) as a real drive does, instead of leaving the request unanswered
-            try:
-                s = self.codec.message("ParamRequest", node).cantools.decode(
-                    bytes(msg.data), decode_choices=False
-                )
-            except Exception:
-                return
-        else:
-            s = res.signals
-        req = ParamRequest(
-            index=int(s.get("ParamIndex", 0)),
-            access=int(s.get("ParamAccess", 0)),
-            value=float(s.get("ParamValue", 0.0)),
-        )
-        self._preq.setdefault(node, []).append(req)
-        c["rx.param_request"] += 1
-
-    def _on_sync(self, signals: dict[str, Any]) -> None:
-        self.sync_count += 1
-        self.counters["rx.sync"] += 1
-        sc = signals.get("SyncCounter")
-        if sc is not None:
-            sc = int(sc)
-            if self.last_sync_counter is not None and sc != (self.last_sync_counter + 1) % 65536:
-                self.counters["sync.gaps"] += 1
-            self.last_sync_counter = sc
+    _receive = engine_rx.receive
+    _param_request = engine_rx.param_request
+    _on_sync = engine_rx.on_sync
 
     # ------------------------------------------------------------------ transmit
-    def _encode(self, k: int) -> list[tuple[int, can.Message]]:
+    def _encode(self, k: int) -> list[Any]:
         """The tick's frames, per node in ``_TX_ORDER`` (nodes ascending): Emergency and ParamResponse
-        per frame (events), the cyclic ones from the batched encoders."""
+        per frame (events), the cyclic ones from the batched encoders. (offset 0, message) pairs; on the
+        usual tick (every Feedback, no event) the messages only, their wire-cache keys in ``_tx_keys``."""
         io, src = self.io, self._src
         self._fill()
-        due: list[tuple[str, list[Any]]] = []
-        for f, b, period, phase, any_due, make in self._batches:
-            if any_due is not None and not any_due[k % len(any_due)]:
+        due: list[list[Any]] = []  # per batch due this tick: a message (or None) per node column
+        extra: list[tuple[int, int, can.Message]] = []  # (column, batch, message) of the sparse batches
+        for j, (f, b, period, phase, cols_at, make) in enumerate(self._batches):
+            if cols_at is None:
+                done = b.run(src, k, period, phase)
+                if done == len(b.nodes):  # every node due and encoded (the usual Feedback)
+                    b.any_failed = False
+                    self.counters[self._tx_key[f]] += done
+                    due.append(self._many[j](b.frame_ids, bytearray(b.out.tobytes()), b.length))
+                    continue
+                payloads = b.payloads(done)
+                if payloads:
+                    due.append(self._messages(f, b, payloads, make))
                 continue
-            payloads = b.encode(src, k, period, phase)
-            if payloads:
-                due.append((f, self._messages(f, b, payloads, make)))
-        if not (io.param_responses or np.count_nonzero(io.n_emerg)):  # the usual tick: no events
-            if len(due) == 1:
-                return [(0, m) for m in due[0][1] if m is not None]
-            per_node = zip(*(msgs for _, msgs in due), strict=True)  # Feedback, Diagnostics, Heartbeat
-            return [(0, m) for ms in per_node for m in ms if m is not None]
+            cols = cols_at[k % len(cols_at)]
+            if not cols:
+                continue
+            some = b.encode_some(src, k, period, phase, cols)
+            ok = [(i, j, make(b.frame_ids[i], data)) for i, data in some if data is not None]
+            if ok:
+                self.counters[self._tx_key[f]] += len(ok)
+            if b.any_failed:
+                self._failed(f, b)
+            extra += ok
+        events = io.param_responses or np.count_nonzero(io.n_emerg)
+        if not events and len(due) == 1 and (not self._batches[0][4]) and None not in due[0]:
+            frames, keys = due[0], self._keys[0].copy()  # every node's Feedback; the sparse frames after
+            if extra:  # their node's
+                extra.sort(key=_col_batch)
+                for x, (i, j, m) in enumerate(extra):
+                    frames.insert(i + 1 + x, m)
+                    keys.insert(i + 1 + x, self._keys[j][i])
+            self._tx_keys = keys
+            return frames
+        self._tx_keys = None
+        per_batch = due if not extra else due + self._columns(extra)
+        if not events:  # Feedback, Diagnostics, Heartbeat per node
+            return [(0, m) for ms in zip(*per_batch, strict=True) for m in ms if m is not None]
         frames: list[tuple[int, can.Message]] = []
         enc = self._enc
         n_emerg, emerg, presp = io.n_emerg.tolist(), io.emerg, io.param_responses
@@ -525,11 +436,18 @@ class Engine:
                 enc(frames, em_s, {"FaultCode": int(emerg[i, j, 0]), "FaultData": float(emerg[i, j, 1])})
             for pr in presp.get(n, ()):
                 enc(frames, pr_s, pr)
-            for _, msgs in due:
+            for msgs in per_batch:
                 m = msgs[i]
                 if m is not None:
                     frames.append((0, m))
         return frames
+
+    def _columns(self, extra: list[tuple[int, int, can.Message]]) -> list[list[Any]]:
+        """The sparse batches' messages as one list per batch (in batch order), None where none."""
+        by: dict[int, list[Any]] = {}
+        for i, j, m in extra:
+            by.setdefault(j, [None] * len(self.nodes))[i] = m
+        return [by[j] for j in sorted(by)]
 
     def _messages(self, function: str, b: FrameBatch, payloads: list, make: Any) -> list[Any]:
         """can.Messages of a batch's payloads (None where not due or not encodable, counted as the
@@ -542,10 +460,13 @@ class Engine:
         ok = len(out) - out.count(None)
         if ok:
             self.counters[self._tx_key[function]] += ok
+        self._failed(function, b)
+        return out
+
+    def _failed(self, function: str, b: FrameBatch) -> None:
         for i in b.failed():  # as the per-frame path counts an encode error
             self.counters["tx.encode_error." + function] += 1
             self.last_encode_error = f"{function} node {b.nodes[i]}: {b.error(i, self._src)}"
-        return out
 
     def _enc(self, frames: list, spec: tuple, signals: dict[str, Any]) -> None:
         r, function, node, key = spec
