@@ -48,7 +48,7 @@ import can
 import numpy as np
 
 from dbc.batch import BatchSender, CommandBatch, FrameBatch, message_factory, messages_factory
-from dbc.codec import Codec, EncodeError
+from dbc.codec import Codec, EncodeError, shared_codec
 from dbc.routes import tx_route
 from firmware_model.device import DeviceBatch, NodeOutput
 from firmware_model.firmware import REJECTION_REASONS
@@ -61,18 +61,8 @@ from .metrics import Counters
 
 RX_FUNCTIONS = engine_rx.RX_FUNCTIONS
 TX_FUNCTIONS = ("Emergency", "Feedback", "Diagnostics", "ParamResponse", "Heartbeat")
-_CODECS: dict[bool, Codec] = {}
 
 _TX_ORDER = ("Emergency", "ParamResponse", "Feedback", "Diagnostics", "Heartbeat")  # per node, as _encode
-
-
-def shared_codec(fd: bool = False) -> Codec:
-    """One Codec per profile for the process: loading the DBC takes ~0.4 s and a Codec holds no
-    per-bus state (E2E state lives in the senders/receivers)."""
-    c = _CODECS.get(fd)
-    if c is None:
-        c = _CODECS[fd] = Codec(fd=fd)
-    return c
 
 
 def _offset(frame: tuple[int, can.Message]) -> int:

@@ -394,8 +394,8 @@ def warm() -> dict[str, Any]:
     no run pays for them; returns :func:`worker_info`."""
     if _WORKER["warm_s"] is None:
         t0 = time.perf_counter()
+        from dbc.codec import shared_codec
         from emulator.api import Emulator
-        from emulator.pytest_plugin import shared_codec
 
         shared_codec(False)
         with Emulator(bus=None, nodes=[1], mode="fast") as emu:
