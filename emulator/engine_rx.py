@@ -14,7 +14,7 @@ import can
 
 from dbc.codec import Decoded
 from dbc.routes import rx_route
-from firmware_model.device_params import ParamRequest
+from firmware_model.firmware_params import ParamRequest
 
 RX_FUNCTIONS = ("Command", "ParamRequest", "Sync")
 # What a received standard ID is to this Engine (precomputed per ID: one dict lookup per frame).
