@@ -449,26 +449,11 @@ def messages_factory(is_fd: bool, brs: bool) -> Callable[[Sequence[int], bytearr
 def message_factory(is_fd: bool, brs: bool) -> Callable[[int, bytes], Any]:
     """``make(arbitration_id, data) -> can.Message`` with exactly the attributes ``can.Message(
     arbitration_id=…, data=…, is_extended_id=False, is_fd=…, bitrate_switch=…)`` sets, without its keyword
-    handling (≈ 3× cheaper; the Engine builds one per transmitted frame)."""
-    import can
-
-    new = can.Message.__new__
-    cls = can.Message
+    handling (≈ 3× cheaper; the Engine builds one per transmitted frame): a batch of one of
+    :func:`messages_factory`, on a copy of ``data``."""
+    many = messages_factory(is_fd, brs)
 
     def make(aid: int, data: bytes) -> Any:
-        m = new(cls)
-        m.timestamp = 0.0
-        m.arbitration_id = aid
-        m.is_extended_id = False
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.is_fd = is_fd
-        m.is_rx = True
-        m.bitrate_switch = brs
-        m.error_state_indicator = False
-        m.data = d = bytearray(data)
-        m.dlc = len(d)
-        return m
+        return many((aid,), bytearray(data), len(data))[0]
 
     return make

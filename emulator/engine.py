@@ -331,15 +331,7 @@ class Engine:
         frames = self._encode(k)
         keys = self._tx_keys  # the wire-cache keys of a plain message list, from _encode
         if keys is not None and not self.faults and not self.bus_timing:
-            wire, cache, refresh = 0, self._wire_cache, self.WIRE_REFRESH
-            for key, msg in zip(keys, frames, strict=True):
-                entry = cache.get(key)
-                if entry is None or entry[1] >= refresh:
-                    wire += self._wire_exact(msg, key)
-                else:
-                    entry[1] += 1
-                    wire += entry[0]
-            self.tx_wire_ns += wire
+            self.tx_wire_ns += self._wire_sum(zip(keys, frames, strict=True))
             self.counters["tx.frames"] += len(frames)
             return frames, True
         if keys is not None:
@@ -353,20 +345,21 @@ class Engine:
             frames.sort(key=_offset)  # stable: with no offsets (all 0) the order stays
         if self.bus_timing:
             frames = bustiming.pace(frames, self.wire_ns)
-        wire = 0
-        cache = self._wire_cache
-        refresh = self.WIRE_REFRESH
-        for _, msg in frames:
-            key = (msg.arbitration_id, msg.is_fd, len(msg.data))
+        self.tx_wire_ns += self._wire_sum(((m.arbitration_id, m.is_fd, len(m.data)), m) for _, m in frames)
+        self.counters["tx.frames"] += len(frames)
+        return frames, False
+
+    def _wire_sum(self, keyed: Iterable[tuple[tuple[int, bool, int], can.Message]]) -> int:
+        """Wire time of the (cache key, frame) pairs of one tick, as :meth:`wire_ns` per frame [ns]."""
+        wire, cache, refresh = 0, self._wire_cache, self.WIRE_REFRESH
+        for key, msg in keyed:
             entry = cache.get(key)
             if entry is None or entry[1] >= refresh:
                 wire += self._wire_exact(msg, key)
             else:
                 entry[1] += 1
                 wire += entry[0]
-        self.tx_wire_ns += wire
-        self.counters["tx.frames"] += len(frames)
-        return frames, False
+        return wire
 
     # ------------------------------------------------------------------ receive
     _receive = engine_rx.receive
