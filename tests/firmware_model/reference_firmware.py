@@ -2,33 +2,22 @@
 Python implementation before the firmware became one compiled batch step (``_firmware_kernel.py``).
 ``test_firmware_reference.py`` checks the compiled firmware against it bit for bit; keep it unchanged.
 
-The firmware of one IEHA node: state machine, watchdog, E2E accounting, limits, faults, parameter access.
-
-One :meth:`Firmware.step` per device tick (1 ms). It sees only what a real controller board sees: the decoded
-command of this tick (signal values in SI), the reasons why other Command frames were rejected, parameter
-requests, and the sensor readings sampled at the start of the tick. It decides what the voice-coil inner loop
-is asked to do (``drive_mode``, ``drive_setpoint``) for the plant step that follows.
-
-Pure and deterministic: no I/O, no clock, no randomness. The per-tick path uses plain attributes and avoids
-allocations except the output lists it must return.
-
-State machine (docs/firmware.md has the diagram and the fault table)::
-
-    BOOT --(boot_ticks elapsed)--> DISABLED --(valid command, Mode SPOOL_POSITION|COIL_CURRENT)--> ENABLED
-    ENABLED --(valid command, Mode DISABLED)--> DISABLED
-    DISABLED|ENABLED --(fault)--> FAULT --(FaultReset rising edge, Mode DISABLED, cause gone)--> DISABLED
-
-Within one tick: parameter requests are served first, then the monitors evaluate the readings, then this
-tick's rejections are counted (they are taken to precede the tick's valid command), then the valid command is
-applied, then the watchdog and the monitors may raise a fault, last the drive request follows from the state.
+Its logic is kept verbatim; the code tables it shares with the package (the rejection reasons and the
+FaultData enums) are imported from ``firmware_model.firmware``: they are the contract, not the logic.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from enum import IntEnum
 
+from firmware_model.firmware import (
+    INVALID_COMMAND_REASONS,
+    REJECTION_REASONS,
+    Direction,
+    InvalidCommand,
+    SensorCheck,
+)
 from firmware_model.firmware_params import (
     PARAM_TABLE,
     TICK_S,
@@ -41,43 +30,6 @@ from firmware_model.firmware_params import (
     firmware_version_number,
 )
 from firmware_model.types import DeviceState, DriveMode, FaultCode, Mode
-
-#: Rejection reasons of Command frames the codec/E2E check reports (NodeInput.rejections).
-REJECTION_REASONS = ("crc", "counter", "wrong_dlc", "out_of_range", "nan", "malformed")
-#: Reasons the firmware adds itself for commands that passed E2E but cannot be used.
-INVALID_COMMAND_REASONS = ("invalid_mode", "invalid_setpoint")
-
-
-class InvalidCommand(IntEnum):
-    """FaultData of INVALID_SETPOINT."""
-
-    MODE = 1  # Mode missing, not finite, not integral or not a Mode value
-    FAULT_RESET = 2  # FaultReset not finite
-    SETPOINT_MISSING = 3  # no setpoint signal for the requested mode
-    SETPOINT_NOT_FINITE = 4  # NaN or ±inf setpoint
-
-
-class SensorCheck(IntEnum):
-    """FaultData of SENSOR_IMPLAUSIBLE: which plausibility check failed (the first in this order)."""
-
-    POSITION_RANGE = 1  # beyond the end stops by more than position_range_margin, or not finite
-    POSITION_JUMP = 2  # second difference of three readings beyond max_position_accel · dt²
-    POSITION_STUCK = 3  # bit-identical reading for stuck_ticks while the pump moves the load
-    VELOCITY_RANGE = 4  # |v| > max_velocity, or not finite
-    PRESSURE_A_RANGE = 5  # below range − margin, saturated (within margin of full scale), or not finite
-    PRESSURE_B_RANGE = 6
-    SUPPLY_PRESSURE_RANGE = 7
-    ECCENTRICITY_RANGE = 8  # |E| > 1.5 E_max, or not finite
-    SPOOL_POSITION_RANGE = 9  # |X| > 1.5 x_max, or not finite
-    COIL_CURRENT_RANGE = 10  # |i| > 1.5 i_max, or not finite
-
-
-class Direction(IntEnum):
-    """Which chamber (OVER_PRESSURE) or which end (POSITION_LIMIT, END_STOP_SPEED) a monitor saw."""
-
-    A_OR_MIN = 1  # chamber A / the y_min end
-    B_OR_MAX = 2  # chamber B / the y_max end
-
 
 # Module-level aliases: the per-tick path avoids Enum attribute lookups and Enum construction.
 _BOOT, _DISABLED = DeviceState.BOOT, DeviceState.DISABLED
