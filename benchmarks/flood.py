@@ -60,6 +60,7 @@ while True:
         bus.send(msgs[n & 4095])
         n += 1
 print(n / (time.monotonic() - t0), flush=True)
+bus.shutdown()
 """
 
 
