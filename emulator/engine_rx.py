@@ -7,6 +7,7 @@ Why a module of its own: engine.py keeps the tick and the transmit side within o
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -100,16 +101,8 @@ def receive(eng: Any, frames_in: Sequence[can.Message]) -> None:
         if r is not None and r[0] == _RX_OWN:
             n_own += 1  # not our echo (the runner drops those): a duplicate node or a spoofer
             eng.foreign_on_own_id[r[1]] += 1
-        try:  # wire_ns, inlined; a frame python-can cannot even describe has none
-            key = (msg.arbitration_id, msg.is_fd, len(msg.data))
-            entry = cache.get(key)
-            if entry is None or entry[1] >= refresh:
-                wire += eng._wire_exact(msg, key)
-            else:
-                entry[1] += 1
-                wire += entry[0]
-        except Exception:
-            pass
+        with contextlib.suppress(Exception):  # a frame python-can cannot even describe has no wire time
+            wire += eng.wire_ns(msg)
         if r is None:
             n_foreign += 1
             continue
