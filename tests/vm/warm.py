@@ -58,15 +58,26 @@ def warm_kernels() -> None:
         dev.tick({1: NodeInput(command=cmd)})
     for _ in range(20):
         dev.tick()
+    # the Engine compiles the batch codec's kernels (dbc.batch) and its source fill (emulator.engine_io) when
+    # it is built: build one per profile and drive it, so a CLI forked in the guest compiles nothing under TCG
+    from dbc.codec import E2ESender, shared_codec
+    from emulator.engine import Engine
+
+    for fd in (False, True):
+        eng, codec, tx = Engine([1, 2], fd=fd), shared_codec(fd), E2ESender()
+        for k in range(80):
+            sig = {"Mode": 1, "FaultReset": 0, "SpoolPositionSetpoint": 1e-5 * (k % 7)}
+            eng.tick([codec.encode_si("Command", n, sig, tx) for n in (1, 2)])
 
 
 def kernel_stats() -> dict[str, int]:
-    """numba dispatchers of the model: how many signatures came from the cache and how many were compiled."""
+    """numba dispatchers of the model, the batch codec and the Engine: how many signatures came from the
+    cache and how many were compiled."""
     from numba.core.registry import CPUDispatcher
 
     hits = misses = 0
     for name, mod in list(sys.modules.items()):
-        if not name.startswith("firmware_model"):
+        if not name.startswith(("firmware_model", "dbc", "emulator")):
             continue
         for obj in vars(mod).values():
             if isinstance(obj, CPUDispatcher) and obj.__module__ == name:
