@@ -101,8 +101,9 @@ def test_codec_and_kernels_load_once_per_worker(study_file):
     assert sum(i["runs"] for i in infos.values()) == 8
     for i in infos.values():
         assert i["warm_s"] is not None  # the worker plugin ran before the first task
-        # every run of the worker used the same two codec objects (the Engine's and the client's)
-        assert i["runs"] == 0 or i["codec_objects"] == 2
+        # every run of the worker used the same codec object: the Engine and the client share the
+        # process's one Codec (dbc.codec.shared_codec)
+        assert i["runs"] == 0 or i["codec_objects"] == 1
 
 
 def _free_port() -> int:
