@@ -126,7 +126,7 @@ class Engine:
         self.bus_timing = bus_timing
         self.bitrate = bitrate
         self.data_bitrate = data_bitrate
-        # the device's arrays (DEVICE_IO): its own when it has them, else the temporary adapter
+        # the device's arrays (DeviceBatch.io) and its tick on them
         self.io, self._tick_io = self.device.io, self.device.tick_io
         io = self.io
         self._col = {n: self.device.index(n) for n in self.nodes}

@@ -59,20 +59,17 @@ def receive(eng: Any, frames_in: Sequence[can.Message]) -> None:
     q_data, q_col = batch.queue
     add_data, add_col = q_data.append, q_col.append
     refresh = eng.WIRE_REFRESH
-    fast_get, length, exact = eng._cmd_fast.get, batch.length, eng._wire_exact
+    fast_get, exact = eng._cmd_fast.get, eng._wire_exact
     n_frames = n_own = n_foreign = n_other = n_cmd = 0
     wire = 0
     for msg in frames_in:
-        try:  # the usual frame: a Command of a hosted node the batch takes (as take(), no side effect)
+        try:  # the usual frame: a Command of a hosted node the batch takes (take() has no side effect)
             f = fast_get(msg.arbitration_id) if msg.is_extended_id is False else None
             if f is not None:
-                fd, data = msg.is_fd, msg.data
-                cls = data.__class__
-                if not ((fd is False or fd is True) and not (msg.is_remote_frame or msg.is_error_frame)
-                        and (cls is bytearray or cls is bytes) and len(data) == length
-                        and msg.dlc == length):  # fmt: skip
+                fd = msg.is_fd
+                data = take(msg) if (fd is False or fd is True) else None
+                if data is None:
                     f = None
-                msg.timestamp  # noqa: B018 - as take()
         except Exception:
             f = None
         if f is not None:
