@@ -9,7 +9,7 @@ Receive side (``emulator.engine_rx``; never raises on any input): each frame is 
 with the E2E receiver state of its node (per-node receivers, so each device's ``E2EMaxCounterDelta`` is its
 own N). The tick's
 ordinary Commands are decoded together by ``dbc.batch.CommandBatch`` straight into the device's input
-arrays (DEVICE_IO: ``device.io``); any frame it cannot take goes through the per-frame route, in arrival
+arrays (``DeviceBatch.io``); any frame it cannot take goes through the per-frame route, in arrival
 order and on the same E2E state, so every verdict is the codec's.
 
 * ``Command`` for a hosted node: the last valid one of the tick is latched and handed to the firmware

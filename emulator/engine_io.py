@@ -1,4 +1,4 @@
-"""Between the device's arrays (DEVICE_IO: ``dev.io``) and the frames of the Engine: which array each
+"""Between the device's arrays (``DeviceBatch.io``) and the frames of the Engine: which array each
 transmitted signal comes from, and the per-node ``NodeOutput`` view of a tick for callers that read it.
 
 Why a module of its own: the Engine's hot path reads the arrays directly (one matrix per tick, encoded in
