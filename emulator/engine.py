@@ -244,7 +244,13 @@ class Engine:
     def outputs(self) -> dict[int, NodeOutput]:
         """Each node's outputs of the last tick as ``NodeOutput`` (built on first access after a tick)."""
         if self._outputs is None:
-            self._outputs = engine_io.outputs(self.nodes, self.io, self._src, self.fd)
+            self._outputs = outs = self.device.outputs()
+            for out in outs.values():  # as on the wire: Tick on its modulus, FD: the diagnostics in Feedback
+                fb = out.feedback
+                if self.fd:
+                    for key, v in out.diagnostics.items():
+                        fb.setdefault(key, v)
+                fb["Tick"] = int(out.tick) % self._tick_mod
         return self._outputs
 
     WIRE_REFRESH = 32  # exact stuffing recomputed every 32nd frame of an ID (it costs ~20 µs a frame)

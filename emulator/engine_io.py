@@ -1,8 +1,9 @@
 """Between the device's arrays (``DeviceBatch.io``) and the frames of the Engine: which array each
-transmitted signal comes from, and the per-node ``NodeOutput`` view of a tick for callers that read it.
+transmitted signal comes from, and the per-tick source matrix the batched encoders read.
 
 Why a module of its own: the Engine's hot path reads the arrays directly (one matrix per tick, encoded in
-one call by :class:`dbc.batch.FrameBatch`); the dict view is built only when someone asks for it.
+one call by :class:`dbc.batch.FrameBatch`); the dict view (``Engine.outputs``) is the device's own,
+built only when someone asks for it.
 """
 
 from __future__ import annotations
@@ -13,10 +14,8 @@ import numpy as np
 from numba import njit
 
 from dbc.batch_kernels import compiled
-from firmware_model.device import NodeOutput
 from firmware_model.firmware_params import TICK_S
 from firmware_model.sensors import CHANNELS
-from firmware_model.types import DeviceState, FaultCode
 
 # rows of the Engine's per-tick source matrix: the 9 sensor channels, then these
 ROW_STATE, ROW_FAULT, ROW_TICK, ROW_UPTIME, ROW_VERSION = range(len(CHANNELS), len(CHANNELS) + 5)
@@ -70,23 +69,3 @@ def filler(src: np.ndarray, io: Any, tick_mod: int) -> Any:
 
     return fill
 
-
-def outputs(nodes: list[int], io: Any, src: np.ndarray, fd: bool) -> dict[int, NodeOutput]:
-    """The ``NodeOutput`` of each node for the last tick, as the Engine's dicts were: Feedback's ``Tick`` on
-    the wire's modulus and, in the FD profile, the diagnostics merged into Feedback."""
-    out: dict[int, NodeOutput] = {}
-    cols = src.T.tolist()
-    for i, n in enumerate(nodes):
-        v = cols[i]
-        fb = {k: v[r] for k, r in sources("Feedback", fd).items()}
-        for k in ("State", "Tick"):
-            fb[k] = int(fb[k])
-        diag = {k: v[r] for k, r in DIAGNOSTICS.items()}
-        hb = {"State": int(v[ROW_STATE]), "FaultCode": int(v[ROW_FAULT]), "UptimeMs": v[ROW_UPTIME],
-              "FirmwareVersion": int(v[ROW_VERSION])}  # fmt: skip
-        em = [{"FaultCode": int(io.emerg[i, j, 0]), "FaultData": float(io.emerg[i, j, 1])}
-              for j in range(int(io.n_emerg[i]))]  # fmt: skip
-        pr = list(io.param_responses.get(n, ()))
-        state, fault = DeviceState(int(v[ROW_STATE])), FaultCode(int(v[ROW_FAULT]))
-        out[n] = NodeOutput(fb, diag, hb, em, pr, state, fault, int(io.tick))
-    return out

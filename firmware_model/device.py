@@ -306,7 +306,10 @@ class DeviceBatch:
                         preq = {}
                     preq[nid] = inp.param_requests
         self.tick_io(preq)
+        return self.outputs()
 
+    def outputs(self) -> dict[int, NodeOutput]:
+        """Each node's outputs of the last tick (:meth:`tick` or :meth:`tick_io`), as fresh dicts."""
         io = self.io
         pos, vel, p_a, p_b, spool, ecc, i_coil, p_sup, temp = io.meas.tolist()
         states, faults, n_emerg = io.state.tolist(), io.fault.tolist(), io.n_emerg.tolist()
