@@ -277,6 +277,11 @@ class Codec:
         """GenMsgCycleTime of a function (0 = event-driven); the same for every node."""
         return self.message(function, 0 if function == "Sync" else 1).cycle_ms
 
+    def tick_modulo(self) -> int:
+        """M: the values of Feedback's ``Tick`` in this profile (the wire carries the device tick mod M:
+        8 classic, 2³² FD); the same for every node."""
+        return 1 << int(self.message("Feedback", 1).cantools.get_signal_by_name("Tick").length)
+
     # ------------------------------------------------------------------------------------------ encoding
 
     def encode_data(

@@ -161,7 +161,7 @@ class Engine:
         self.tx_wire_ns = 0  # wire time of everything sent / received (bus load)
         self.rx_wire_ns = 0
         self._wire_cache: dict[tuple[int, bool, int], list[int]] = {}
-        self._tick_mod = self._signal_modulus("Feedback", "Tick")
+        self._tick_mod = self.codec.tick_modulo()
         self._wire_counter: dict[int, int] = {}  # last alive counter on the wire per Feedback ID (faults)
         self._tx_key = {f: "tx." + f for f in TX_FUNCTIONS}
         self._dividers = np.array(
@@ -195,10 +195,6 @@ class Engine:
 
     def _divider(self, node: int) -> int:
         return max(1, int(self.device.feedback_divider(node)))
-
-    def _signal_modulus(self, function: str, signal: str) -> int:
-        sig = self.codec.message(function, self.nodes[0]).cantools.get_signal_by_name(signal)
-        return int(sig.maximum) + 1
 
     def _tx_spec(self, function: str, node: int) -> tuple:
         """(the codec's compiled route or None if the profile has no such frame, function, node, counter

@@ -52,7 +52,7 @@ def align(
     codec = Codec(fd=fd)
     ref = min(nodes) if nodes else 1
     fb_id = protocol.frame_id("Feedback", ref)
-    modulo = 1 << int(codec.message("Feedback", ref).cantools.get_signal_by_name("Tick").length)
+    modulo = codec.tick_modulo()
     device_fns = ("Feedback", "Diagnostics", "Heartbeat", "Emergency", "ParamResponse")
     # pass 1: positions of SYNCs and of the reference node's Feedbacks with their Tick
     syncs: list[int] = []  # frame index of each recorded SYNC

@@ -167,8 +167,7 @@ class IEHAClient:
         self.sent = 0
         self.foreign = 0
         self.links = {n: NodeView(n) for n in self.nodes}
-        feedback = self.codec.message("Feedback", self.nodes[0]).cantools.get_signal_by_name("Tick")
-        self.tick_modulo = 1 << int(feedback.length)
+        self.tick_modulo = self.codec.tick_modulo()
         accepted = controller_rx_ids(self.nodes)
         self._want = {i: self.codec.by_id[i] for i in accepted if i in self.codec.by_id}
         self.rx = RxPath(bus, accepted) if bus is not None and accept_filter else None

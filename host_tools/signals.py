@@ -57,11 +57,6 @@ def unwrap_tick(newest: int, raw: int, modulo: int, elapsed: float) -> int:
     return newest + d
 
 
-def tick_modulo(codec: Codec) -> int:
-    """M: the number of values of the Feedback ``Tick`` signal in this profile (8 classic, 2³² FD)."""
-    return 1 << int(codec.message("Feedback", 1).cantools.get_signal_by_name("Tick").length)
-
-
 @dataclass
 class TraceSignals:
     """What :func:`trace_signals` found: ``nodes[node][signal] = (t [s], values SI)`` (a Command's Mode is
@@ -96,7 +91,7 @@ def trace_signals(frames: Sequence[can.Message], *, fd: bool | None = None, peri
     if period is None:
         period = protocol.cycle_time(protocol.SYNC_ID, fd) or 1e-3
     codec = shared_codec(fd)
-    modulo = tick_modulo(codec)
+    modulo = codec.tick_modulo()
     fb_nodes = {c[1] for m in frames if not m.is_extended_id
                 and (c := protocol.classify(m.arbitration_id)) is not None and c[0] == "Feedback"}
     have_fb = bool(fb_nodes)
