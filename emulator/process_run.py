@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from dbc import transport as _shared
-from dbc.errors import BusError, UsageError
+from dbc.errors import BusError, UsageError, one_line
 
 from .buses import BusSpec, parse_bus_spec, resolve
 from .workers import READY_MARK, READY_TIMEOUT_S, WorkerError
@@ -68,7 +68,7 @@ def bus_layout(
         try:
             spec = _one_bus(entry, fd=fd, allow_network=allow_network)
         except (ValueError, BusError, TypeError) as e:
-            raise UsageError(f"{label}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+            raise UsageError(f"{label}: {one_line(e)}") from None
         if spec.nodes is None:
             if nodes_per_bus is None:
                 raise UsageError(f"{label}: needs nodes (e.g. nodes=1;2), or give nodes_per_bus")

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from dbc.errors import IEHAError
+from dbc.errors import IEHAError, one_line
 
 from . import sim
 from .spec import Study, from_dict, load
@@ -71,7 +71,7 @@ def connect(scheduler: str, timeout: float = 5.0) -> Client:
     try:
         return Client(scheduler, timeout=f"{timeout}s")
     except (OSError, TimeoutError, ValueError, TypeError) as e:
-        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        why = one_line(e)
         raise ClusterError(f"no Dask scheduler answers at {scheduler} within {timeout:g} s ({why})") from None
 
 
